@@ -1,0 +1,282 @@
+"""Robosuite environments for (task, variant, modality), with seeded resets.
+
+`make_env` builds the robosuite environment a task file names, with the variant's changes applied
+through a subclass of that environment (`_load_model` runs on every hard reset, so the changes hold
+on every episode), and wraps it in `TaskEnv`, which returns the modality's observations under
+robomimic's key names and makes every reset a pure function of its seed.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import fgbench  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+import numpy as np
+
+from fgbench.errors import FgbenchError, SpecError
+from fgbench.taskspec import MaterialChange, PlacementChange, TaskSpec, VariantSpec, get_task
+
+CONTROL_FREQ = 20  # Hz, as robomimic collected its data
+
+
+def _robosuite():
+    """Import robosuite quietly, once, with images in the usual top-row-first order."""
+    # robosuite warns on import (no private macro file, optional robot packages) and on every make
+    # (controller configs for body parts a Panda lacks): noise, not news. Errors still show.
+    logging.getLogger("robosuite_logs").addFilter(lambda record: record.levelno >= logging.ERROR)
+    import robosuite
+    from robosuite import macros
+
+    # MuJoCo renders bottom-up ("opengl"); "opencv" makes robosuite flip frames the right way up.
+    macros.IMAGE_CONVENTION = "opencv"
+    return robosuite
+
+
+def robomimic_to_robosuite_key(key: str) -> str:
+    return "object-state" if key == "object" else key
+
+
+def _iter_samplers(sampler):
+    """A robosuite placement sampler and, for composite samplers, every sampler inside it."""
+    yield sampler
+    for child in getattr(sampler, "samplers", {}).values():
+        yield from _iter_samplers(child)
+
+
+def apply_placement(root_sampler, change: PlacementChange) -> list[str]:
+    """Set new ranges on every sampler whose name matches the change's glob; returns their names."""
+    matched = [s for s in _iter_samplers(root_sampler) if fnmatch.fnmatchcase(s.name, change.sampler)]
+    if not matched:
+        names = [s.name for s in _iter_samplers(root_sampler)]
+        raise SpecError(f"placement change names sampler {change.sampler!r}, but this environment has only {names}")
+    for s in matched:
+        if change.x_range is not None:
+            s.x_range = list(change.x_range)
+        if change.y_range is not None:
+            s.y_range = list(change.y_range)
+        if change.rotation is not None:
+            s.rotation = list(change.rotation)
+    return [s.name for s in matched]
+
+
+def apply_material(model, change: MaterialChange) -> None:
+    """Edit a material (and the file of its texture) in a robosuite model's MJCF asset tree."""
+    robosuite = _robosuite()
+    asset = model.asset
+    mat = next((m for m in asset.iter("material") if m.get("name") == change.material), None)
+    if mat is None:
+        names = sorted(m.get("name") for m in asset.iter("material") if m.get("name"))
+        raise SpecError(f"material {change.material!r} not in this environment; its materials: {names}")
+    if change.specular is not None:
+        mat.set("specular", f"{change.specular:g}")
+    if change.shininess is not None:
+        mat.set("shininess", f"{change.shininess:g}")
+    if change.texture is not None:
+        textures = Path(robosuite.__file__).parent / "models" / "assets" / "textures"
+        path = textures / change.texture
+        if not path.is_file():
+            raise SpecError(f"texture file {change.texture!r} not found in {textures}")
+        tex = next((t for t in asset.iter("texture") if t.get("name") == mat.get("texture")), None)
+        if tex is None:
+            raise SpecError(f"material {change.material!r} has no texture to replace")
+        tex.set("file", str(path))
+
+
+_VARIANT_CLASSES: dict[tuple, type] = {}
+
+
+def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
+    """A subclass of robosuite's `env_name` that applies `variant` whenever the model is (re)built.
+
+    robosuite registers every environment subclass by class name, so the name is made unique, and
+    classes are reused for equal variants.
+    """
+    key = (env_name, repr(variant), fast_render)
+    if key in _VARIANT_CLASSES:
+        return _VARIANT_CLASSES[key]
+    robosuite = _robosuite()
+    from robosuite.environments.base import REGISTERED_ENVS
+
+    if env_name not in REGISTERED_ENVS:
+        raise SpecError(f"robosuite has no environment {env_name!r}")
+    base = REGISTERED_ENVS[env_name]
+
+    def _load_model(self):
+        base._load_model(self)
+        for change in variant.materials:
+            apply_material(self.model, change)
+        for change in variant.placements:
+            apply_placement(self.placement_initializer, change)
+        # Samplers keep the rng they were built with; point them all at the env's current one so a
+        # reset seeded through `self.rng` fixes object placement too.
+        for sampler in _iter_samplers(self.placement_initializer):
+            sampler.rng = self.rng
+
+    def _initialize_sim(self, *args, **kwargs):
+        base._initialize_sim(self, *args, **kwargs)
+        ctx = getattr(self.sim, "_render_context_offscreen", None)
+        if fast_render and ctx is not None:
+            # Shadows and reflections double the cost of a software-rendered frame; demonstrations and
+            # rollouts are rendered with the same settings, so the policy never sees the difference.
+            import mujoco
+
+            ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+    cls_name = f"Fgbench_{env_name}_{variant.name}_{len(_VARIANT_CLASSES)}"
+    cls = type(cls_name, (base,), {"_load_model": _load_model, "_initialize_sim": _initialize_sim})
+    _VARIANT_CLASSES[key] = cls
+    return cls
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    task: str
+    variant: str = "in_domain"
+    modality: str = "low_dim"
+    record_frames: bool = False  # also render `frame_camera` (for image-based detectors)
+    fast_render: bool = True
+
+
+class TaskEnv:
+    """One robosuite environment of a (task, variant, modality), seeded per reset."""
+
+    def __init__(self, config: EnvConfig):
+        self.config = config
+        self.spec: TaskSpec = get_task(config.task)
+        self.variant: VariantSpec = self.spec.variant(config.variant)
+        self.modality = self.spec.modality(config.modality)
+        cameras = list(self.modality.cameras)
+        if config.record_frames and self.spec.frame_camera not in cameras:
+            cameras.append(self.spec.frame_camera)
+        self.cameras = tuple(cameras)
+        self.image_size = self.modality.image_size if config.modality == "image" else 84
+        self.env_name = self.variant.env_name or self.spec.env_name
+        self.env_kwargs = {**self.spec.env_kwargs, **self.variant.env_kwargs}
+
+        robosuite = _robosuite()
+        from robosuite.controllers import load_composite_controller_config
+
+        cls = variant_env_class(self.env_name, self.variant, config.fast_render)
+        render = bool(self.cameras)
+        try:
+            self.env = cls(
+                robots=list(self.spec.robots),
+                controller_configs=load_composite_controller_config(controller="BASIC"),
+                has_renderer=False,
+                has_offscreen_renderer=render,
+                use_camera_obs=render,
+                camera_names=list(self.cameras) or "agentview",
+                camera_heights=self.image_size,
+                camera_widths=self.image_size,
+                control_freq=CONTROL_FREQ,
+                horizon=self.spec.horizon,
+                ignore_done=True,  # the rollout loop owns the horizon
+                reward_shaping=False,
+                hard_reset=True,
+                **self.env_kwargs,
+            )
+        except Exception as exc:
+            if render and ("EGL" in str(exc) or "OSMesa" in str(exc) or "GL" in type(exc).__name__):
+                raise FgbenchError(
+                    f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {exc}; "
+                    "run scripts/setup.sh (installs libegl1/libosmesa6) or try MUJOCO_GL=osmesa"
+                ) from exc
+            raise
+        self._robosuite_version = robosuite.__version__
+        self.action_dim = int(self.env.action_dim)
+        self.seed: int | None = None
+        self._last_obs: dict | None = None
+
+    # -- episode control -------------------------------------------------------------------------
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        """Start an episode whose initial state depends only on `seed` (robot noise, object placement)."""
+        self.seed = int(seed)
+        self.env.rng = np.random.default_rng(self.seed)
+        raw = self.env.reset()
+        return self._observe(raw)
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool]:
+        """Apply one action; returns (observation, reward, success)."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (self.action_dim,):
+            raise FgbenchError(f"action has shape {action.shape}; {self.config.task} takes ({self.action_dim},)")
+        raw, reward, _, _ = self.env.step(action)
+        return self._observe(raw), float(reward), self.is_success()
+
+    def refresh(self) -> dict[str, np.ndarray]:
+        """Observations of the current sim state (after the state was changed from outside)."""
+        self.env.sim.forward()
+        return self._observe(self.env._get_observations(force_update=True))
+
+    def is_success(self) -> bool:
+        return bool(self.env._check_success())
+
+    # -- observations ----------------------------------------------------------------------------
+    def _observe(self, raw: dict) -> dict[str, np.ndarray]:
+        obs = {key: np.asarray(raw[robomimic_to_robosuite_key(key)]) for key in self.modality.obs_keys}
+        for cam in self.cameras:
+            obs[f"{cam}_image"] = raw[f"{cam}_image"]
+        self._last_obs = obs
+        self._raw_obs = raw
+        return obs
+
+    @property
+    def raw_obs(self) -> dict:
+        """Every observation robosuite produced at the last step, privileged state included (for experts)."""
+        return self._raw_obs
+
+    def frame(self) -> np.ndarray | None:
+        """The detector camera's latest frame (H, W, 3 uint8), or None if frames are not recorded."""
+        key = f"{self.spec.frame_camera}_image"
+        return None if self._last_obs is None or key not in self._last_obs else self._last_obs[key]
+
+    def get_state(self) -> np.ndarray:
+        """Flattened MuJoCo state, as robomimic stores it under `states`."""
+        return np.asarray(self.env.sim.get_state().flatten())
+
+    def env_args(self) -> dict:
+        """robomimic's `data.attrs["env_args"]`, plus the fgbench task/variant that produced it."""
+        return {
+            "env_name": self.env_name,
+            "env_version": self._robosuite_version,
+            "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+            "env_kwargs": {
+                "robots": list(self.spec.robots),
+                "control_freq": CONTROL_FREQ,
+                "horizon": self.spec.horizon,
+                "reward_shaping": False,
+                "camera_names": list(self.cameras),
+                "camera_heights": self.image_size,
+                "camera_widths": self.image_size,
+                "controller": "BASIC",
+                **self.env_kwargs,
+            },
+            "fgbench": {
+                "task": self.config.task,
+                "variant": self.config.variant,
+                "modality": self.config.modality,
+                "fast_render": self.config.fast_render,
+            },
+        }
+
+    def env_args_json(self) -> str:
+        return json.dumps(self.env_args(), sort_keys=True)
+
+    def close(self) -> None:
+        self.env.close()
+
+    def __enter__(self) -> "TaskEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def make_env(task: str, variant: str = "in_domain", modality: str = "low_dim", **kwargs) -> TaskEnv:
+    return TaskEnv(EnvConfig(task=task, variant=variant, modality=modality, **kwargs))
