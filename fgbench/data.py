@@ -1,0 +1,61 @@
+"""In-memory rollouts: what every detector and protocol consumes.
+
+A `Rollout` is one episode: per-step policy features f_t = [h_t, a_t], the raw observations the
+policy saw, the detector camera's frames, and its outcome. Rollout files (robomimic-layout HDF5)
+load into these.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Frame:
+    """What a monitor sees at one control step."""
+
+    t: int
+    features: np.ndarray | None = None  # (K + A,) float32: policy hidden state and action
+    obs: dict[str, np.ndarray] = field(default_factory=dict)  # low-dim observations by robomimic key
+    image: np.ndarray | None = None  # (H, W, 3) uint8 frame of the task's detector camera
+
+
+@dataclass
+class Rollout:
+    features: np.ndarray  # (T, K + A) float32
+    success: bool  # final task outcome: False = failure, the positive class for detection
+    obs: dict[str, np.ndarray] = field(default_factory=dict)  # key -> (T, ...)
+    frames: np.ndarray | None = None  # (T, H, W, 3) uint8
+    first_success_step: int | None = None  # step index of first success, if any
+    meta: dict = field(default_factory=dict)  # task, variant, condition, seed, ...
+
+    def __post_init__(self) -> None:
+        self.features = np.asarray(self.features, dtype=np.float32)
+        if self.features.ndim != 2:
+            raise ValueError(f"features must be (T, D), got shape {self.features.shape}")
+        for key, value in self.obs.items():
+            if len(value) != len(self):
+                raise ValueError(f"obs[{key!r}] has {len(value)} steps, features have {len(self)}")
+        if self.frames is not None and len(self.frames) != len(self):
+            raise ValueError(f"frames have {len(self.frames)} steps, features have {len(self)}")
+
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+    @property
+    def failed(self) -> bool:
+        return not self.success
+
+    def frame(self, t: int) -> Frame:
+        return Frame(
+            t=t,
+            features=self.features[t],
+            obs={k: v[t] for k, v in self.obs.items()},
+            image=None if self.frames is None else self.frames[t],
+        )
+
+    def frames_iter(self):
+        for t in range(len(self)):
+            yield self.frame(t)

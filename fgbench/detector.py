@@ -1,0 +1,95 @@
+"""The one interface every failure detector implements, and the detector registry.
+
+A detector is fitted on success rollouts only (unless it declares itself an oracle), then monitors
+an episode step by step: `reset()` at the start, `step(frame) -> score` once per control step, a
+higher score meaning "more likely to fail". `score(rollout)` scores a recorded episode and must give
+exactly the streamed numbers; the default implementation streams.
+
+Register a detector with `@register_detector("name")`. A package outside fgbench registers its own
+through the entry-point group `fgbench.detectors`, pointing either at the class or at a module that
+registers on import::
+
+    [project.entry-points."fgbench.detectors"]
+    my_detector = "my_package.detector:MyDetector"
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+import pkgutil
+from typing import ClassVar, Literal, Sequence
+
+import numpy as np
+
+from fgbench.data import Frame, Rollout
+from fgbench.registry import Registry
+
+Consumes = Literal["features", "low_dim", "images"]
+
+
+class Detector(abc.ABC):
+    #: set by @register_detector
+    name: ClassVar[str] = ""
+    #: what `step` reads from a Frame: policy features [h, a], raw low-dim obs, or camera images
+    consumes: ClassVar[Consumes] = "features"
+    #: needs pretrained weights (CLIP, SAM) that may be absent on a machine
+    needs_pretrained_weights: ClassVar[bool] = False
+    #: an oracle that trains on real failures too (e.g. FailGuard's "mixed data" ablation)
+    needs_failures: ClassVar[bool] = False
+    #: a sanity reference (episode_length, random), not a method
+    is_sanity: ClassVar[bool] = False
+
+    def __init__(self, seed: int = 0, **config):
+        self.seed = int(seed)
+        self.config = config
+
+    @classmethod
+    def unavailable_reason(cls, **config) -> str | None:
+        """Why this detector cannot run here (e.g. weights missing), or None if it can."""
+        return None
+
+    @abc.abstractmethod
+    def fit(self, train: Sequence[Rollout]) -> None:
+        """Learn from training rollouts (successes only, unless `needs_failures`)."""
+
+    @abc.abstractmethod
+    def reset(self) -> None:
+        """Forget the current episode; called before its first step."""
+
+    @abc.abstractmethod
+    def step(self, frame: Frame) -> float:
+        """Score one control step given everything seen since `reset()`."""
+
+    def score(self, rollout: Rollout) -> np.ndarray:
+        """Per-step scores of a recorded episode, equal to streaming it through reset/step."""
+        self.reset()
+        return np.array([self.step(f) for f in rollout.frames_iter()], dtype=np.float64)
+
+
+def _load_builtin_detectors() -> None:
+    import fgbench.baselines as pkg
+
+    for info in pkgutil.iter_modules(pkg.__path__):
+        importlib.import_module(f"{pkg.__name__}.{info.name}")
+
+
+DETECTORS: Registry[type[Detector]] = Registry(
+    "detector", entry_point_group="fgbench.detectors", loader=_load_builtin_detectors
+)
+
+
+def register_detector(name: str):
+    """Class decorator: register a Detector subclass under `name`."""
+
+    def decorate(cls: type[Detector]) -> type[Detector]:
+        if not (isinstance(cls, type) and issubclass(cls, Detector)):
+            raise TypeError(f"@register_detector({name!r}) must decorate a subclass of fgbench.detector.Detector")
+        cls.name = name
+        return DETECTORS.add(name, cls)
+
+    return decorate
+
+
+def get_detector(name: str) -> type[Detector]:
+    return DETECTORS.get(name)

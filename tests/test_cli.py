@@ -1,0 +1,68 @@
+from typer.testing import CliRunner
+
+from fgbench.cli import app
+
+runner = CliRunner()
+
+
+def test_help_on_every_command():
+    for args in ([], ["list"], ["env-check"], ["demos"], ["train-policy"], ["collect"], ["run"], ["leaderboard"],
+                 ["report"], ["list", "tasks"], ["list", "detectors"], ["list", "profiles"]):
+        result = runner.invoke(app, [*args, "--help"])
+        assert result.exit_code == 0, (args, result.output)
+        assert "Usage" in result.output
+
+
+def test_list_tasks_shows_five_tasks_and_their_variants():
+    result = runner.invoke(app, ["list", "tasks"], env={"COLUMNS": "250"})
+    assert result.exit_code == 0
+    for task in ("lift", "can", "square", "tool_hang", "transport"):
+        assert task in result.output
+    for variant in ("ood_texture", "ood_object", "ood_nut_shape", "ood_tool_rotation", "ood_hammer_rotation", "ood_all"):
+        assert variant in result.output
+
+
+def test_list_detectors_and_profiles():
+    result = runner.invoke(app, ["list", "detectors"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0 and "episode_length" in result.output and "sanity" in result.output
+    result = runner.invoke(app, ["list", "profiles"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0 and all(p in result.output for p in ("smoke", "default", "paper"))
+
+
+def test_unbuilt_commands_say_so_and_fail():
+    for command in ("demos", "train-policy", "collect", "run", "leaderboard", "report"):
+        result = runner.invoke(app, [command, "--all"])
+        assert result.exit_code != 0
+        assert "not built yet" in result.output
+
+
+def test_env_check_unknown_task_names_the_known_ones():
+    result = runner.invoke(app, ["env-check", "--task", "stack"], env={"COLUMNS": "200"})
+    assert result.exit_code == 2
+    assert "unknown task 'stack'" in result.output and "lift" in result.output
+
+
+def test_env_check_passes_for_lift(monkeypatch):
+    result = runner.invoke(app, ["env-check", "--task", "lift", "--modality", "low_dim", "--steps", "2"],
+                           env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    assert "robosuite" in result.output and "MUJOCO_GL" in result.output
+    assert "lift/ood_all/low_dim: ok" in result.output
+    assert "env-check passed" in result.output
+
+
+def test_extra_task_file_option(tmp_path, fresh_task_registry):
+    path = tmp_path / "mine.toml"
+    path.write_text("""
+name = "my_task"
+env_name = "Lift"
+robots = ["Panda"]
+horizon = 10
+[modalities.low_dim]
+obs_keys = ["object"]
+[variants.in_domain]
+""")
+    result = runner.invoke(app, ["--task-file", str(path), "list", "tasks"], env={"COLUMNS": "250"})
+    assert result.exit_code == 0 and "my_task" in result.output
+    result = runner.invoke(app, ["--task-file", str(tmp_path / "missing.toml"), "list", "tasks"])
+    assert result.exit_code == 2 and "does not exist" in result.output

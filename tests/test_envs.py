@@ -1,0 +1,234 @@
+"""Every variant builds, steps and really differs from in-domain in what it claims."""
+
+import fnmatch
+
+import mujoco
+import numpy as np
+import pytest
+
+from fgbench.envs import make_env
+from fgbench.errors import FgbenchError, SpecError
+from fgbench.taskspec import TASKS, get_task
+
+ALL_VARIANTS = [(t, v) for t in TASKS.names() for v in get_task(t).variants]
+
+
+@pytest.mark.parametrize("task, variant", ALL_VARIANTS)
+def test_every_variant_builds_and_steps_low_dim(task, variant):
+    with make_env(task, variant, "low_dim") as env:
+        obs = env.reset(seed=3)
+        assert set(obs) == set(env.modality.obs_keys)
+        assert all(np.all(np.isfinite(v)) for v in obs.values())
+        obs2, reward, success = env.step(np.zeros(env.action_dim))
+        assert reward in (0.0, 1.0) and isinstance(success, bool)
+        assert env.action_dim == (14 if task == "transport" else 7)
+
+
+@pytest.mark.parametrize("task, variant", ALL_VARIANTS)
+def test_every_variant_builds_and_steps_image(task, variant):
+    with make_env(task, variant, "image") as env:
+        obs = env.reset(seed=3)
+        cams = env.spec.modality("image").cameras
+        for cam in cams:
+            img = obs[f"{cam}_image"]
+            assert img.shape == (84, 84, 3) and img.dtype == np.uint8
+            assert img.std() > 0, f"blank image from {cam}"
+        obs2, _, _ = env.step(np.zeros(env.action_dim))
+        assert not np.array_equal(obs2["robot0_eef_pos"], np.zeros(3))
+
+
+def test_images_are_right_way_up():
+    """MuJoCo renders bottom-up; the observation must be that render flipped (top row first)."""
+    with make_env("lift", "in_domain", "image") as env:
+        obs = env.reset(0)
+        raw = env.env.sim.render(camera_name="agentview", width=84, height=84)
+    assert not np.array_equal(raw, obs["agentview_image"])
+    np.testing.assert_array_equal(raw[::-1], obs["agentview_image"])
+
+
+def test_same_seed_same_initial_state_and_different_seeds_differ():
+    with make_env("lift", "in_domain") as env:
+        env.reset(11)
+        a = env.get_state()
+        env.reset(12)
+        b = env.get_state()
+        env.reset(11)
+        c = env.get_state()
+    np.testing.assert_array_equal(a, c)
+    assert not np.array_equal(a, b)
+    with make_env("lift", "in_domain") as other:  # a second process-local env gives the same
+        other.reset(11)
+        np.testing.assert_array_equal(a, other.get_state())
+
+
+def test_seeded_episode_replays_identically():
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(15, 7))
+    runs = []
+    for _ in range(2):
+        with make_env("square", "ood_position") as env:
+            env.reset(5)
+            runs.append(np.stack([env.step(a)[0]["object"] for a in actions]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def _matching_samplers(env, pattern):
+    from fgbench.envs import _iter_samplers
+
+    return [s for s in _iter_samplers(env.env.placement_initializer) if fnmatch.fnmatchcase(s.name, pattern)]
+
+
+_DRAW = {"x_range": lambda s: s._sample_x(None), "y_range": lambda s: s._sample_y(None)}
+
+
+@pytest.mark.parametrize("task, variant", [(t, v) for t, v in ALL_VARIANTS if get_task(t).variant(v).placements])
+def test_placement_variants_sample_in_the_new_range(task, variant):
+    """The env's own samplers carry the variant's ranges; many draws land in them, and outside
+    the in-domain range wherever the new range is not inside the old one."""
+    with make_env(task, "in_domain") as base, make_env(task, variant) as env:
+        base.reset(0)
+        env.reset(0)
+        for change in get_task(task).variant(variant).placements:
+            samplers = _matching_samplers(env, change.sampler)
+            assert samplers
+            for sampler in samplers:
+                [old] = _matching_samplers(base, sampler.name)
+                changed = []
+                for attr in ("x_range", "y_range", "rotation"):
+                    new = getattr(change, attr)
+                    if new is None:
+                        continue
+                    assert tuple(getattr(sampler, attr)) == new
+                    old_range = tuple(getattr(old, attr))
+                    changed.append(not np.allclose(old_range, new, atol=1e-9))
+                    if attr not in _DRAW:
+                        continue  # rotations: checked on real spawns (tool_hang) below
+                    draws = np.array([_DRAW[attr](sampler) for _ in range(300)])
+                    assert draws.min() >= new[0] - 1e-9 and draws.max() <= new[1] + 1e-9
+                    if new[0] < old_range[0] - 1e-9 or new[1] > old_range[1] + 1e-9:
+                        assert np.any((draws < old_range[0] - 1e-6) | (draws > old_range[1] + 1e-6))
+                assert any(changed), f"{variant} leaves {sampler.name} as in-domain"
+
+
+def _spawns(task, variant, key, n=8):
+    with make_env(task, variant) as env:
+        return np.array([env.reset(seed).__class__ and env.raw_obs[key].copy() for seed in range(n)])
+
+
+def test_lift_cube_really_spawns_in_the_shifted_range():
+    base = _spawns("lift", "in_domain", "cube_pos")
+    far = _spawns("lift", "ood_far_position", "cube_pos")
+    assert np.all(np.abs(base[:, :2]) <= 0.03 + 1e-6)
+    assert np.all((far[:, :2] >= 0.05 - 1e-6) & (far[:, :2] <= 0.10 + 1e-6))
+    shifted = _spawns("lift", "ood_position", "cube_pos", n=16)
+    assert np.all((shifted[:, 0] >= -0.05 - 1e-6) & (shifted[:, 0] <= 0.03 + 1e-6))
+    assert np.all((shifted[:, 1] >= -0.01 - 1e-6) & (shifted[:, 1] <= 0.03 + 1e-6))
+
+
+def test_square_nut_and_tool_hang_objects_really_spawn_shifted():
+    nut = _spawns("square", "ood_position", "SquareNut_pos")
+    assert np.all((nut[:, 0] >= -0.125 - 1e-6) & (nut[:, 0] <= -0.12 + 1e-6))
+    stand = _spawns("tool_hang", "ood_stand_position", "base_pos", n=3)
+    np.testing.assert_allclose(stand[:, :2], [[-0.10, 0.0]] * 3, atol=1e-6)
+    base_tool = _spawns("tool_hang", "in_domain", "tool_pos", n=4)
+    ood_tool = _spawns("tool_hang", "ood_tool_position", "tool_pos", n=4)
+    assert np.all(base_tool[:, 1] <= -0.18 + 1e-6) and np.all(ood_tool[:, 1] >= -0.20 - 1e-6)
+
+
+def test_tool_hang_wrench_rotation_really_changes():
+    def yaws(variant):
+        with make_env("tool_hang", variant) as env:
+            out = []
+            for seed in range(4):
+                env.reset(seed)
+                w, x, y, z = env.raw_obs["tool_quat"][[3, 0, 1, 2]]  # robosuite obs quats are xyzw
+                out.append(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+            return np.degrees(out)
+
+    assert np.all(np.abs(yaws("in_domain") - (-110)) <= 10.5)
+    assert np.all(np.abs(yaws("ood_tool_rotation") - 60) <= 10.5)
+
+
+def _material(env, name):
+    model = env.env.sim.model._model
+    return model, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
+
+
+def test_lift_material_and_texture_variants():
+    with make_env("lift", "ood_material", "image") as env, make_env("lift", "in_domain", "image") as base:
+        model, mid = _material(env, "cube_redwood_mat")
+        assert (model.mat_specular[mid], model.mat_shininess[mid]) == pytest.approx((0.7, 0.2))
+        bmodel, bmid = _material(base, "cube_redwood_mat")
+        assert (bmodel.mat_specular[bmid], bmodel.mat_shininess[bmid]) == pytest.approx((0.4, 0.1))
+    with make_env("lift", "ood_texture", "image") as env, make_env("lift", "in_domain", "image") as base:
+        tex = [t.get("file") for t in env.env.model.asset.iter("texture") if t.get("name") == "cube_redwood"]
+        assert tex[0].endswith("blue-wood.png")
+        a, b = env.reset(4), base.reset(4)
+        np.testing.assert_array_equal(a["robot0_eef_pos"], b["robot0_eef_pos"])
+        assert not np.array_equal(a["agentview_image"], b["agentview_image"])  # the cube looks different
+        # a blue cube: more blue than red where the two frames differ
+        diff = np.any(a["agentview_image"] != b["agentview_image"], axis=-1)
+        pix = a["agentview_image"][diff].astype(float)
+        assert pix[:, 2].mean() > pix[:, 0].mean()
+
+
+def test_lift_texture_changes_images_only():
+    with make_env("lift", "ood_texture") as env, make_env("lift", "in_domain") as base:
+        np.testing.assert_array_equal(env.reset(2)["object"], base.reset(2)["object"])
+
+
+def test_can_becomes_a_milk_carton_and_square_nut_round():
+    with make_env("can", "ood_object") as env:
+        env.reset(0)
+        assert env.env.obj_to_use == "Milk" and "Milk_pos" in env.raw_obs
+    with make_env("can", "in_domain") as env:
+        env.reset(0)
+        assert env.env.obj_to_use == "Can"
+    with make_env("square", "ood_nut_shape") as env:
+        env.reset(0)
+        assert env.env.obj_to_use == "RoundNut" and "RoundNut_pos" in env.raw_obs
+    with make_env("square", "ood_all") as env:  # round nut and shifted x together
+        nut = env.reset(0) and env.raw_obs["RoundNut_pos"]
+        assert -0.125 - 1e-6 <= nut[0] <= -0.12 + 1e-6
+
+
+def test_transport_trash_cube_is_blue():
+    with make_env("transport", "ood_texture") as env:
+        tex = {t.get("name"): t.get("file") for t in env.env.model.asset.iter("texture")}
+        assert tex["trash_redwood"].endswith("blue-wood.png")
+
+
+def test_unknown_names_and_bad_actions_give_clear_errors():
+    from fgbench.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match="known tasks"):
+        make_env("stack")
+    with pytest.raises(UnknownNameError, match="ood_position"):
+        make_env("lift", "ood_nothing")
+    with make_env("lift") as env:
+        env.reset(0)
+        with pytest.raises(FgbenchError, match=r"takes \(7,\)"):
+            env.step(np.zeros(3))
+
+
+def test_variant_naming_a_missing_sampler_or_material_fails_clearly(tmp_path, fresh_task_registry):
+    from fgbench.taskspec import load_task_file
+
+    path = tmp_path / "t.toml"
+    path.write_text("""
+name = "bad_lift"
+env_name = "Lift"
+robots = ["Panda"]
+horizon = 50
+[modalities.low_dim]
+obs_keys = ["object"]
+[variants.in_domain]
+[variants.ood_sampler]
+placements = [{ sampler = "NoSuchSampler", x_range = [0, 0.1] }]
+[variants.ood_material]
+materials = [{ material = "no_mat", specular = 0.5 }]
+""")
+    load_task_file(path)
+    with pytest.raises(SpecError, match="NoSuchSampler.*ObjectSampler"):
+        make_env("bad_lift", "ood_sampler")
+    with pytest.raises(SpecError, match="material 'no_mat' not in this environment"):
+        make_env("bad_lift", "ood_material")
