@@ -24,7 +24,7 @@ from fgbench.taskspec import MaterialChange, PlacementChange, TaskSpec, VariantS
 CONTROL_FREQ = 20  # Hz, as robomimic collected its data
 
 
-def _robosuite():
+def import_robosuite():
     """Import robosuite quietly, once, with images in the usual top-row-first order."""
     # robosuite warns on import (no private macro file, optional robot packages) and on every make
     # (controller configs for body parts a Panda lacks): noise, not news. Errors still show.
@@ -66,7 +66,7 @@ def apply_placement(root_sampler, change: PlacementChange) -> list[str]:
 
 def apply_material(model, change: MaterialChange) -> None:
     """Edit a material (and the file of its texture) in a robosuite model's MJCF asset tree."""
-    robosuite = _robosuite()
+    robosuite = import_robosuite()
     asset = model.asset
     mat = next((m for m in asset.iter("material") if m.get("name") == change.material), None)
     if mat is None:
@@ -99,7 +99,7 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
     key = (env_name, repr(variant), fast_render)
     if key in _VARIANT_CLASSES:
         return _VARIANT_CLASSES[key]
-    robosuite = _robosuite()
+    robosuite = import_robosuite()
     from robosuite.environments.base import REGISTERED_ENVS
 
     if env_name not in REGISTERED_ENVS:
@@ -159,7 +159,7 @@ class TaskEnv:
         self.env_name = self.variant.env_name or self.spec.env_name
         self.env_kwargs = {**self.spec.env_kwargs, **self.variant.env_kwargs}
 
-        robosuite = _robosuite()
+        robosuite = import_robosuite()
         from robosuite.controllers import load_composite_controller_config
 
         cls = variant_env_class(self.env_name, self.variant, config.fast_render)
