@@ -1,0 +1,58 @@
+"""Content-addressed artifacts: every stage's output lives under a hash of its config and inputs.
+
+A changed config or input changes the hash, so only what depends on it is recomputed, and a run
+that was interrupted simply finds the artifacts it already finished.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+
+
+def cache_root() -> Path:
+    """FGBENCH_CACHE, else .fgbench_cache in the current directory."""
+    return Path(os.environ.get("FGBENCH_CACHE", ".fgbench_cache"))
+
+
+def _canonical(obj):
+    if is_dataclass(obj):
+        return _canonical(asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): _canonical(v) for k, v in sorted(obj.items())}
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def config_hash(*parts) -> str:
+    """A short stable hash of JSON-able parts (dataclasses, dicts, lists, numbers, strings)."""
+    text = json.dumps([_canonical(p) for p in parts], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def file_hash(path: str | os.PathLike) -> str:
+    """sha256 of a file's bytes (first 16 hex digits), memoised on (path, size, mtime)."""
+    path = Path(path)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _FILE_HASHES:
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        _FILE_HASHES[key] = h.hexdigest()[:16]
+    return _FILE_HASHES[key]
+
+
+_FILE_HASHES: dict[tuple, str] = {}
+
+
+def artifact_path(stage: str, name: str, *parts, suffix: str = ".hdf5") -> Path:
+    """Where `stage`'s artifact for (parts) lives: <cache>/<stage>/<name>-<hash><suffix>."""
+    return cache_root() / stage / f"{name}-{config_hash(stage, *parts)}{suffix}"

@@ -1,0 +1,153 @@
+"""Demonstrations from the scripted experts, written as robomimic-layout HDF5.
+
+Episodes are seeded (seed = index of the attempt); only successes are kept, and each demo ends a
+few steps after its first success, as robomimic's do. The file records how many attempts it took,
+so the expert's success rate travels with its data.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fgbench import cache
+from fgbench.envs import EnvConfig, TaskEnv
+from fgbench.errors import FgbenchError
+from fgbench.experts import EXPERTS
+from fgbench.hdf5io import Episode, read_dataset, write_dataset
+from fgbench.parallel import run_parallel
+from fgbench.taskspec import get_task
+
+POST_SUCCESS_STEPS = 5
+DEMO_SEED_OFFSET = 1_000_000  # demo seeds never coincide with rollout seeds
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    task: str
+    modality: str = "low_dim"
+    n: int = 50
+    variant: str = "in_domain"
+    max_attempts_factor: int = 3  # give up after n * factor attempts
+    valid_fraction: float = 0.1
+    split_seed: int = 0
+
+
+_ENVS: dict[EnvConfig, TaskEnv] = {}
+
+
+def _worker_env(config: EnvConfig) -> TaskEnv:
+    if config not in _ENVS:
+        _ENVS[config] = TaskEnv(config)
+    return _ENVS[config]
+
+
+def run_expert_episode(job: tuple[EnvConfig, int]) -> tuple[int, Episode | None, float]:
+    """One seeded expert episode; returns (seed, episode if it succeeded else None, seconds)."""
+    config, seed = job
+    start = time.perf_counter()
+    env = _worker_env(config)
+    obs = env.reset(seed)
+    expert = EXPERTS.get(config.task)(env.env)
+    keys = list(obs)
+    record = {k: [] for k in keys}
+    actions, rewards, states, nexts = [], [], [], {k: [] for k in keys}
+    first_success = None
+    for t in range(env.spec.horizon):
+        states.append(env.get_state())
+        for k in keys:
+            record[k].append(obs[k])
+        action = np.clip(expert(env.raw_obs), -1.0, 1.0)
+        obs, reward, success = env.step(action)
+        for k in keys:
+            nexts[k].append(obs[k])
+        actions.append(action)
+        rewards.append(reward)
+        if success and first_success is None:
+            first_success = t
+        if first_success is not None and t >= first_success + POST_SUCCESS_STEPS:
+            break
+    seconds = time.perf_counter() - start
+    if first_success is None:
+        return seed, None, seconds
+    n = len(actions)
+    dones = np.zeros(n, dtype=np.int64)
+    dones[-1] = 1
+    episode = Episode(
+        obs={k: np.stack(v) for k, v in record.items()},
+        next_obs={k: np.stack(v) for k, v in nexts.items()},
+        actions=np.stack(actions).astype(np.float64),
+        rewards=np.array(rewards),
+        dones=dones,
+        states=np.stack(states),
+        attrs={"seed": seed, "first_success_step": first_success},
+    )
+    return seed, episode, seconds
+
+
+def demo_path(config: DemoConfig) -> Path:
+    return cache.artifact_path("demos", f"{config.task}-{config.modality}", config, _expert_version(config.task))
+
+
+def _expert_version(task: str) -> str:
+    """The expert's source, so that editing an expert invalidates its cached demos."""
+    import inspect
+
+    return cache.config_hash(inspect.getsource(inspect.getmodule(EXPERTS.get(task))))
+
+
+def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | None = None,
+                   force: bool = False) -> tuple[Path, dict]:
+    """Collect `config.n` successful expert demos; returns (path, stats)."""
+    spec = get_task(config.task)
+    spec.variant(config.variant)
+    spec.modality(config.modality)
+    EXPERTS.get(config.task)  # clear error if the task has no expert
+    path = Path(out) if out else demo_path(config)
+    if path.exists() and not force:
+        return path, dict(read_stats(path))
+    env_config = EnvConfig(config.task, config.variant, config.modality)
+    kept: list[Episode] = []
+    attempts = 0
+    seconds = 0.0
+    max_attempts = config.n * config.max_attempts_factor
+    next_seed = DEMO_SEED_OFFSET
+    while len(kept) < config.n and attempts < max_attempts:
+        # attempt a batch sized by the success rate so far
+        rate = len(kept) / attempts if attempts else 1.0
+        batch = min(max_attempts - attempts, max(2, int(np.ceil((config.n - len(kept)) / max(rate, 0.2)))))
+        jobs = [(env_config, s) for s in range(next_seed, next_seed + batch)]
+        next_seed += batch
+        for seed, episode, sec in run_parallel(run_expert_episode, jobs, workers=workers,
+                                               description=f"demos {config.task}/{config.modality}"):
+            attempts += 1
+            seconds += sec
+            if episode is not None and len(kept) < config.n:
+                kept.append(episode)
+    if len(kept) < config.n:
+        raise FgbenchError(
+            f"the {config.task} expert succeeded in only {len(kept)} of {attempts} attempts; "
+            f"{config.n} demos needed (ask for fewer with --n, or improve the expert)")
+    rng = np.random.default_rng(config.split_seed)
+    order = rng.permutation(len(kept))
+    n_valid = max(1, int(round(config.valid_fraction * len(kept)))) if len(kept) > 1 else 0
+    masks = {"valid": sorted(order[:n_valid].tolist()), "train": sorted(order[n_valid:].tolist())}
+    with TaskEnv(env_config) as env:
+        env_args = env.env_args()
+    stats = {"expert_attempts": attempts, "expert_successes": len(kept), "expert_seconds": round(seconds, 2)}
+    write_dataset(path, kept, env_args, masks=masks, attrs={**stats, "config": config.__dict__})
+    return path, stats
+
+
+def read_stats(path: Path) -> dict:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return {k: f["data"].attrs[k] for k in ("expert_attempts", "expert_successes") if k in f["data"].attrs}
+
+
+def load_demos(path: Path, obs_keys: list[str], split: str | None = None) -> list[Episode]:
+    return read_dataset(path, obs_keys=obs_keys, filter_key=split)

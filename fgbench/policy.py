@@ -1,0 +1,237 @@
+"""Behaviour-cloning policies with the encoder/decoder split FailGuard needs.
+
+    h = encode(obs)      the policy's hidden state (K dims), what FailGuard and the feature-level
+                         baselines read, together with
+    a = decode(h)        the action (tanh-bounded, as the OSC_POSE controller takes it).
+
+low_dim: an MLP over robomimic's low-dim keys, standardised with the demos' statistics.
+image:   per camera a small conv trunk with spatial softmax (keypoints), concatenated with the
+         standardised proprioception, then an MLP. It is smaller than robomimic's ResNet-18 trunk
+         because that trunk trains too slowly on two CPU cores to be rerun by users.
+A checkpoint holds config, normalisation statistics and weights in one file.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fgbench.errors import FgbenchError
+from fgbench.hdf5io import Episode, atomic_path
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    task: str
+    modality: str
+    obs_keys: tuple[str, ...]  # low-dim keys (proprioception, and object state for low_dim)
+    image_keys: tuple[str, ...] = ()
+    action_dim: int = 7
+    encoder_sizes: tuple[int, ...] = (256, 256)
+    hidden_dim: int = 128  # K: size of h
+    decoder_sizes: tuple[int, ...] = (256,)
+    conv_channels: tuple[int, ...] = (32, 64, 64)
+    image_size: int = 84
+    steps: int = 4000
+    batch_size: int = 256
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    shift_augment: int = 4  # pixels of random shift for image policies (0 = off)
+    seed: int = 0
+
+
+class SpatialSoftmax(nn.Module):
+    """Feature maps -> expected (x, y) image coordinates of each channel's soft-argmax."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = x.shape
+        attn = F.softmax(x.flatten(2), dim=-1).view(n, c, h, w)
+        ys = torch.linspace(-1, 1, h, device=x.device)
+        xs = torch.linspace(-1, 1, w, device=x.device)
+        ex = (attn.sum(2) * xs).sum(-1)
+        ey = (attn.sum(3) * ys).sum(-1)
+        return torch.cat([ex, ey], dim=1)
+
+
+def mlp(sizes: list[int], final_act: bool) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or final_act:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class ConvTrunk(nn.Module):
+    def __init__(self, channels: tuple[int, ...]):
+        super().__init__()
+        layers, c_in = [], 3
+        for i, c in enumerate(channels):
+            layers += [nn.Conv2d(c_in, c, kernel_size=5 if i == 0 else 3, stride=2 if i < 2 else 1), nn.ReLU()]
+            c_in = c
+        self.conv = nn.Sequential(*layers[:-1])  # no ReLU before the soft-argmax
+        self.keypoints = SpatialSoftmax()
+        self.out_dim = 2 * channels[-1]
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return self.keypoints(self.conv(img))
+
+
+class BCPolicy(nn.Module):
+    def __init__(self, config: PolicyConfig, obs_dims: dict[str, int], stats: dict[str, tuple[np.ndarray, np.ndarray]]):
+        super().__init__()
+        self.config = config
+        self.obs_dims = dict(obs_dims)
+        low_dim = sum(obs_dims[k] for k in config.obs_keys)
+        for key in config.obs_keys:
+            mean, std = stats[key]
+            self.register_buffer(f"mean_{key}", torch.as_tensor(mean, dtype=torch.float32))
+            self.register_buffer(f"std_{key}", torch.as_tensor(std, dtype=torch.float32))
+        self.trunks = nn.ModuleDict({k: ConvTrunk(config.conv_channels) for k in config.image_keys})
+        in_dim = low_dim + sum(t.out_dim for t in self.trunks.values())
+        self.encoder = mlp([in_dim, *config.encoder_sizes, config.hidden_dim], final_act=True)
+        self.decoder = mlp([config.hidden_dim, *config.decoder_sizes, config.action_dim], final_act=False)
+
+    # -- the split ---------------------------------------------------------------------------------
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """obs: key -> (B, ...) float tensors (images (B, H, W, 3) uint8 or float in [0, 255])."""
+        parts = [(obs[k].float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}") for k in self.config.obs_keys]
+        for key, trunk in self.trunks.items():
+            img = obs[key].float().permute(0, 3, 1, 2) / 255.0
+            parts.append(trunk(img))
+        return self.encoder(torch.cat(parts, dim=-1))
+
+    def decode(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.decoder(h))
+
+    def forward(self, obs):
+        return self.decode(self.encode(obs))
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """One step: numpy obs -> (action, h)."""
+        batch = {k: torch.as_tensor(np.asarray(obs[k]))[None] for k in (*self.config.obs_keys, *self.config.image_keys)}
+        h = self.encode(batch)
+        return self.decode(h)[0].numpy().astype(np.float64), h[0].numpy()
+
+    @property
+    def feature_dim(self) -> int:
+        return self.config.hidden_dim + self.config.action_dim
+
+    # -- checkpoint --------------------------------------------------------------------------------
+    def save(self, path: Path, extra: dict | None = None) -> Path:
+        payload = {
+            "format": "fgbench-policy-1",
+            "config": asdict(self.config),
+            "obs_dims": self.obs_dims,
+            "state_dict": self.state_dict(),
+            "extra": extra or {},
+        }
+        with atomic_path(path) as tmp:
+            torch.save(payload, tmp)
+        return Path(path)
+
+
+def load_policy(path: str | Path) -> BCPolicy:
+    path = Path(path)
+    if not path.is_file():
+        raise FgbenchError(f"policy checkpoint {path} does not exist; train one with `fgbench train-policy`")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise FgbenchError(f"{path} is not a readable fgbench policy checkpoint ({exc}); retrain it") from None
+    if not isinstance(payload, dict) or payload.get("format") != "fgbench-policy-1":
+        raise FgbenchError(f"{path} is not an fgbench policy checkpoint (format {payload.get('format')!r})")
+    cfg = payload["config"]
+    config = PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    dims = payload["obs_dims"]
+    dummy = {k: (np.zeros(dims[k]), np.ones(dims[k])) for k in config.obs_keys}
+    policy = BCPolicy(config, dims, dummy)
+    policy.load_state_dict(payload["state_dict"])
+    policy.eval()
+    policy.extra = payload["extra"]
+    return policy
+
+
+# -- training ---------------------------------------------------------------------------------------
+def _stack(episodes: list[Episode], key: str) -> np.ndarray:
+    return np.concatenate([ep.obs[key] for ep in episodes])
+
+
+def _random_shift(img: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """DrQ-style augmentation: pad by replication and crop back at a random offset per sample."""
+    n, h, w, c = img.shape
+    padded = F.pad(img.permute(0, 3, 1, 2).float(), (pad, pad, pad, pad), mode="replicate")
+    ox = torch.randint(0, 2 * pad + 1, (n,), generator=gen)
+    oy = torch.randint(0, 2 * pad + 1, (n,), generator=gen)
+    rows = (oy[:, None] + torch.arange(h)[None])[:, :, None].expand(n, h, w)
+    cols = (ox[:, None] + torch.arange(w)[None])[:, None, :].expand(n, h, w)
+    out = padded[torch.arange(n)[:, None, None], :, rows, cols]  # (n, h, w, c)
+    return out
+
+
+@dataclass
+class TrainResult:
+    policy: BCPolicy
+    train_loss: float
+    valid_loss: float
+    seconds: float
+    history: list = field(default_factory=list)
+
+
+def train_policy(config: PolicyConfig, train: list[Episode], valid: list[Episode], log=None) -> TrainResult:
+    torch.manual_seed(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    obs_dims = {k: int(train[0].obs[k].shape[-1]) for k in config.obs_keys}
+    stats = {}
+    for k in config.obs_keys:
+        x = _stack(train, k).astype(np.float64)
+        stats[k] = (x.mean(0), np.maximum(x.std(0), 1e-3))
+    policy = BCPolicy(config, obs_dims, stats)
+
+    keys = (*config.obs_keys, *config.image_keys)
+    data = {k: torch.as_tensor(_stack(train, k)) for k in keys}
+    actions = torch.as_tensor(np.concatenate([ep.actions for ep in train]), dtype=torch.float32)
+    vdata = {k: torch.as_tensor(_stack(valid, k)) for k in keys} if valid else None
+    vactions = torch.as_tensor(np.concatenate([ep.actions for ep in valid]), dtype=torch.float32) if valid else None
+    opt = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    n = len(actions)
+    start = time.perf_counter()
+    history = []
+    running = 0.0
+    for step in range(1, config.steps + 1):
+        idx = torch.randint(0, n, (min(config.batch_size, n),), generator=gen)
+        batch = {k: data[k][idx] for k in keys}
+        if config.shift_augment:
+            for k in config.image_keys:
+                batch[k] = _random_shift(batch[k], config.shift_augment, gen)
+        loss = F.mse_loss(policy(batch), actions[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        running = 0.98 * running + 0.02 * loss.item() if step > 1 else loss.item()
+        if step % max(1, config.steps // 10) == 0 or step == config.steps:
+            vloss = _eval_loss(policy, vdata, vactions) if vdata else float("nan")
+            history.append({"step": step, "train_loss": running, "valid_loss": vloss})
+            if log:
+                log(f"step {step}/{config.steps}  train {running:.4f}  valid {vloss:.4f}")
+    policy.eval()
+    seconds = time.perf_counter() - start
+    return TrainResult(policy, running, history[-1]["valid_loss"], seconds, history)
+
+
+@torch.no_grad()
+def _eval_loss(policy: BCPolicy, data, actions, batch: int = 1024) -> float:
+    policy.eval()
+    total = 0.0
+    for i in range(0, len(actions), batch):
+        total += F.mse_loss(policy({k: v[i:i + batch] for k, v in data.items()}), actions[i:i + batch],
+                            reduction="sum").item()
+    policy.train()
+    return total / (len(actions) * actions.shape[1])

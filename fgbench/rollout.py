@@ -1,0 +1,161 @@
+"""Roll a policy out and record what detectors consume, as robomimic-layout HDF5.
+
+Per step: the policy's observations, features f_t = [h_t, a_t] (float32), action, reward, MuJoCo
+state, success-so-far and the detector camera's frame. Per rollout: final success, time of first
+success, variant, seed and the policy checkpoint's hash.
+
+By default a rollout runs to the task horizon even after success (`fixed_length`), so successes
+and failures are equally long and episode length carries no label information.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fgbench import cache
+from fgbench.data import Rollout
+from fgbench.envs import EnvConfig, TaskEnv
+from fgbench.hdf5io import Episode, read_dataset, write_dataset
+from fgbench.parallel import run_parallel
+from fgbench.policy import BCPolicy, load_policy
+from fgbench.taskspec import get_task
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    task: str
+    modality: str = "low_dim"
+    variant: str = "in_domain"
+    n: int = 50
+    seed: int = 0  # rollout i uses seed + i
+    fixed_length: bool = True  # keep running to the horizon after success
+    post_success_steps: int = 10  # when not fixed_length: steps kept after the first success
+    horizon: int | None = None  # default: the task's
+    record_frames: bool = True  # detector-camera frames, also for low_dim policies
+
+
+_WORKER: dict = {}
+
+
+def _worker_state(policy_path: str, env_config: EnvConfig) -> tuple[BCPolicy, TaskEnv]:
+    if _WORKER.get("policy_path") != policy_path:
+        _WORKER["policy"] = load_policy(policy_path)
+        _WORKER["policy_path"] = policy_path
+    if _WORKER.get("env_config") != env_config:
+        if "env" in _WORKER:
+            _WORKER["env"].close()
+        _WORKER["env"] = TaskEnv(env_config)
+        _WORKER["env_config"] = env_config
+    return _WORKER["policy"], _WORKER["env"]
+
+
+def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
+    policy_path, policy_hash, config, seed = job
+    env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
+    policy, env = _worker_state(policy_path, env_config)
+    horizon = config.horizon or env.spec.horizon
+    start = time.perf_counter()
+    obs = env.reset(seed)
+    keys = list(policy.config.obs_keys) + list(policy.config.image_keys)
+    record = {k: [] for k in keys}
+    frames, feats, actions, rewards, states, succ = [], [], [], [], [], []
+    first_success = None
+    for t in range(horizon):
+        states.append(env.get_state())
+        for k in keys:
+            record[k].append(obs[k])
+        if config.record_frames:
+            frames.append(env.frame())
+        action, h = policy.act(obs)
+        feats.append(np.concatenate([h, action]).astype(np.float32))
+        obs, reward, success = env.step(action)
+        actions.append(action)
+        rewards.append(reward)
+        if success and first_success is None:
+            first_success = t
+        succ.append(first_success is not None)
+        if not config.fixed_length and first_success is not None and t >= first_success + config.post_success_steps:
+            break
+    n = len(actions)
+    dones = np.zeros(n, dtype=np.int64)
+    dones[-1] = 1
+    extra = {"features": np.stack(feats), "success": np.array(succ)}
+    if config.record_frames:
+        extra["frames"] = np.stack(frames)
+    return Episode(
+        obs={k: np.stack(v) for k, v in record.items()},
+        actions=np.stack(actions),
+        rewards=np.array(rewards),
+        dones=dones,
+        states=np.stack(states),
+        extra=extra,
+        attrs={
+            "success": first_success is not None,
+            "first_success_step": -1 if first_success is None else first_success,
+            "task": config.task,
+            "variant": config.variant,
+            "modality": config.modality,
+            "condition": config.variant,
+            "seed": seed,
+            "policy_hash": policy_hash,
+            "seconds": time.perf_counter() - start,
+        },
+    )
+
+
+def rollout_path(policy_path: Path, config: CollectConfig) -> Path:
+    name = f"{config.task}-{config.modality}-{config.variant}"
+    return cache.artifact_path("rollouts", name, config, cache.file_hash(policy_path))
+
+
+def collect(policy_path: str | Path, config: CollectConfig, workers: int | None = None, out: Path | None = None,
+            force: bool = False) -> Path:
+    """Collect `config.n` seeded rollouts of a policy (cached by policy hash and config)."""
+    spec = get_task(config.task)
+    spec.variant(config.variant)
+    spec.modality(config.modality)
+    policy_path = Path(policy_path)
+    policy = load_policy(policy_path)
+    if policy.config.task != config.task or policy.config.modality != config.modality:
+        from fgbench.errors import FgbenchError
+
+        raise FgbenchError(f"{policy_path} is a {policy.config.task}/{policy.config.modality} policy, "
+                           f"not {config.task}/{config.modality}")
+    path = Path(out) if out else rollout_path(policy_path, config)
+    if path.exists() and not force:
+        return path
+    phash = cache.file_hash(policy_path)
+    jobs = [(str(policy_path), phash, config, config.seed + i) for i in range(config.n)]
+    episodes = run_parallel(run_policy_episode, jobs, workers=workers,
+                            description=f"rollouts {config.task}/{config.modality}/{config.variant}",
+                            rate=lambda ep: f"{len(ep) / ep.attrs['seconds']:.0f} steps/s")
+    env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
+    with TaskEnv(env_config) as env:
+        env_args = env.env_args()
+    n_success = sum(bool(ep.attrs["success"]) for ep in episodes)
+    write_dataset(path, episodes, env_args,
+                  attrs={"config": asdict(config), "policy_hash": phash, "successes": n_success,
+                         "policy_path": str(policy_path)},
+                  link_frames_to=f"{spec.frame_camera}_image")
+    return path
+
+
+def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:
+    """Rollout file -> in-memory Rollouts (features, obs, frames, outcome, metadata)."""
+    extra = ("features", "success", "frames") if with_frames else ("features", "success")
+    out = []
+    for ep in read_dataset(path, extra_keys=extra):
+        first = int(ep.attrs.get("first_success_step", -1))
+        out.append(Rollout(
+            features=ep.extra["features"],
+            success=bool(ep.attrs["success"]),
+            obs={k: v for k, v in ep.obs.items() if not k.endswith("_image")},
+            frames=ep.extra.get("frames"),
+            first_success_step=None if first < 0 else first,
+            meta={k: v for k, v in ep.attrs.items() if k not in ("num_samples",)},
+        ))
+    return out
