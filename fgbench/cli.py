@@ -137,22 +137,108 @@ def _not_built(command: str, what: str) -> None:
     raise typer.Exit(3)
 
 
-@app.command("demos", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def demos() -> None:
-    """Generate scripted-expert demonstrations (robomimic HDF5) or validate a robomimic dataset. [not built yet]"""
-    _not_built("demos", "scripted experts and robomimic HDF5 I/O (demonstrations and policies issue).")
+demos_app = typer.Typer(help="Scripted-expert demonstrations (robomimic HDF5).", invoke_without_command=True)
+app.add_typer(demos_app, name="demos")
 
 
-@app.command("train-policy", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def train_policy() -> None:
-    """Train a behaviour-cloning policy with an encoder/decoder split. [not built yet]"""
-    _not_built("train-policy", "BC policies (demonstrations and policies issue).")
+@demos_app.callback()
+def demos(
+    ctx: typer.Context,
+    task: Optional[str] = typer.Option(None, "--task", "-t", help="Task to generate demos for."),
+    modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
+    n: int = typer.Option(50, "--n", help="Number of successful demos to keep."),
+    out: Optional[Path] = typer.Option(None, help="Write here instead of the cache."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
+    force: bool = typer.Option(False, help="Regenerate even if cached."),
+) -> None:
+    """Generate N successful expert demos: `fgbench demos --task lift --n 50`."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if task is None:
+        err_console.print("error: give --task (one of: " + ", ".join(_task_names()) + ") or a subcommand")
+        raise typer.Exit(2)
+    from fgbench.demos import DemoConfig, generate_demos
+
+    path, stats = _guard(generate_demos, DemoConfig(task, modality=modality, n=n), workers=workers, out=out,
+                         force=force)
+    console.print(f"{path}  ({stats})", highlight=False)
 
 
-@app.command("collect", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def collect() -> None:
-    """Roll a policy out and record features (h, a), frames and outcomes. [not built yet]"""
-    _not_built("collect", "rollout collection (demonstrations and policies issue).")
+@demos_app.command("import")
+def demos_import(file: Path = typer.Argument(..., help="A robomimic dataset, e.g. low_dim_v15.hdf5.")) -> None:
+    """Validate a robomimic-layout dataset and say exactly what is missing or malformed."""
+    from fgbench.hdf5io import validate
+
+    summary = _guard(validate, file)
+    for key, value in summary.items():
+        console.print(f"{key:>10}: {value}", highlight=False)
+    console.print("[green]valid robomimic dataset[/]")
+
+
+@demos_app.command("evaluate")
+def demos_evaluate(
+    task: List[str] = typer.Option(..., "--task", "-t", help="Task(s); 'all' for every task with an expert."),
+    n: int = typer.Option(50, "--n", help="Seeded in-domain episodes per task."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
+) -> None:
+    """Measure each expert's success rate over N seeded episodes; writes results/experts.csv."""
+    from fgbench.demos import evaluate_expert
+    from fgbench.experts import EXPERTS
+
+    tasks = EXPERTS.names() if task == ["all"] else task
+    for t in tasks:
+        row = _guard(evaluate_expert, t, n=n, workers=workers)
+        console.print(f"{t}: {row['successes']}/{row['episodes']} ({row['success_rate']:.0%})")
+
+
+def _task_names() -> list[str]:
+    from fgbench.taskspec import TASKS
+
+    return TASKS.names()
+
+
+@app.command("train-policy")
+def train_policy(
+    task: str = typer.Option(..., "--task", "-t", help="Task."),
+    modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
+    demos: int = typer.Option(50, help="Expert demos to train on (generated if not cached)."),
+    steps: Optional[int] = typer.Option(None, help="Gradient steps (default per modality)."),
+    evaluate: int = typer.Option(50, "--eval", help="Seeded rollouts per variant for evaluation (0 = skip)."),
+    variant: Optional[List[str]] = typer.Option(None, "--variant", "-v", help="Variants to evaluate (default: all)."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
+    force: bool = typer.Option(False, help="Retrain even if cached."),
+) -> None:
+    """Train a BC policy (encoder/decoder split), checkpoint it, and evaluate it -> results/policies.csv."""
+    from fgbench.pipeline import ensure_policy, evaluate_policy
+
+    overrides = {"steps": steps} if steps else {}
+    path = _guard(ensure_policy, task, modality, n_demos=demos, workers=workers, force=force,
+                  log=lambda m: console.print(f"  {m}", highlight=False), **overrides)
+    console.print(f"policy: {path}", highlight=False)
+    if evaluate:
+        for row in _guard(evaluate_policy, path, task, modality, variants=variant, n=evaluate, workers=workers):
+            console.print(f"  {row['variant']:>22}: {row['successes']}/{row['rollouts']} succeeded", highlight=False)
+
+
+@app.command("collect")
+def collect_cmd(
+    policy: Path = typer.Option(..., "--policy", "-p", help="Policy checkpoint (from train-policy)."),
+    task: str = typer.Option(..., "--task", "-t"),
+    modality: str = typer.Option("low_dim", "--modality", "-m"),
+    variant: str = typer.Option("in_domain", "--variant", "-v"),
+    n: int = typer.Option(50, "--n", help="Rollouts."),
+    seed: int = typer.Option(0, help="Rollout i uses seed + i."),
+    fixed_length: bool = typer.Option(True, help="Run to the horizon after success (no length leak)."),
+    frames: bool = typer.Option(True, help="Record 84x84 detector-camera frames."),
+    out: Optional[Path] = typer.Option(None, help="Write here instead of the cache."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
+) -> None:
+    """Roll a policy out and record features (h, a), frames and outcomes (robomimic-layout HDF5)."""
+    from fgbench.rollout import CollectConfig, collect
+
+    config = CollectConfig(task, modality, variant, n=n, seed=seed, fixed_length=fixed_length, record_frames=frames)
+    path = _guard(collect, policy, config, workers=workers, out=out)
+    console.print(str(path), highlight=False)
 
 
 @app.command("run", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})

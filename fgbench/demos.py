@@ -151,3 +151,26 @@ def read_stats(path: Path) -> dict:
 
 def load_demos(path: Path, obs_keys: list[str], split: str | None = None) -> list[Episode]:
     return read_dataset(path, obs_keys=obs_keys, filter_key=split)
+
+
+def evaluate_expert(task: str, n: int = 50, workers: int | None = None) -> dict:
+    """Success rate of the task's expert over exactly `n` seeded in-domain episodes -> results/experts.csv."""
+    from fgbench.provenance import provenance
+    from fgbench.results import results_dir, upsert_rows
+
+    config = EnvConfig(task, "in_domain", "low_dim")
+    EXPERTS.get(task)
+    jobs = [(config, DEMO_SEED_OFFSET + i) for i in range(n)]
+    results = run_parallel(run_expert_episode, jobs, workers=workers, description=f"expert {task}")
+    successes = [ep for _, ep, _ in results if ep is not None]
+    row = {
+        "task": task, "episodes": n, "successes": len(successes), "success_rate": round(len(successes) / n, 4),
+        "seeds": f"{DEMO_SEED_OFFSET}-{DEMO_SEED_OFFSET + n - 1}",
+        "mean_first_success_step": round(float(np.mean([ep.attrs["first_success_step"] for ep in successes])), 1)
+        if successes else float("nan"),
+        "seconds_per_episode": round(float(np.mean([s for _, _, s in results])), 2),
+        "expert_version": _expert_version(task),
+        **provenance(),
+    }
+    upsert_rows(results_dir() / "experts.csv", [row], key=["task"])
+    return row

@@ -1,0 +1,90 @@
+"""The stages from demonstrations to evaluated policies, each cached by content hash.
+
+    ensure_demos  -> demos.hdf5      (scripted expert, successes only)
+    ensure_policy -> policy.pt       (behaviour cloning on the demos' train split)
+    evaluate_policy -> results/policies.csv rows (seeded rollouts per variant)
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, replace
+from pathlib import Path
+
+from fgbench import cache
+from fgbench.demos import DemoConfig, generate_demos, load_demos
+from fgbench.policy import PolicyConfig, train_policy
+from fgbench.provenance import provenance
+from fgbench.results import results_dir, upsert_rows
+from fgbench.rollout import CollectConfig, collect, load_rollouts
+from fgbench.taskspec import get_task
+
+# Defaults measured to reach the issue's success targets on this machine; overridable per call.
+POLICY_DEFAULTS = {
+    "low_dim": dict(steps=5000, batch_size=256),
+    "image": dict(steps=3000, batch_size=64),
+}
+
+
+def policy_config(task: str, modality: str, **overrides) -> PolicyConfig:
+    spec = get_task(task)
+    mod = spec.modality(modality)
+    image_keys = tuple(f"{cam}_image" for cam in mod.cameras) if modality == "image" else ()
+    action_dim = 7 * len(spec.robots)
+    params = {**POLICY_DEFAULTS[modality], **overrides}
+    return PolicyConfig(task=task, modality=modality, obs_keys=tuple(mod.obs_keys), image_keys=image_keys,
+                        action_dim=action_dim, image_size=mod.image_size, **params)
+
+
+def ensure_demos(task: str, modality: str, n: int, workers: int | None = None, force: bool = False) -> Path:
+    path, _ = generate_demos(DemoConfig(task, modality=modality, n=n), workers=workers, force=force)
+    return path
+
+
+def ensure_policy(task: str, modality: str, n_demos: int = 50, workers: int | None = None, force: bool = False,
+                  log=None, **overrides) -> Path:
+    """Train (or find) the BC policy for (task, modality) on `n_demos` expert demos."""
+    config = policy_config(task, modality, **overrides)
+    demos = ensure_demos(task, modality, n_demos, workers=workers)
+    path = cache.artifact_path("policies", f"{task}-{modality}", config, cache.file_hash(demos), suffix=".pt")
+    if path.exists() and not force:
+        return path
+    keys = [*config.obs_keys, *config.image_keys]
+    train, valid = load_demos(demos, keys, "train"), load_demos(demos, keys, "valid")
+    result = train_policy(config, train, valid, log=log)
+    result.policy.save(path, extra={
+        "demos": str(demos), "demos_hash": cache.file_hash(demos), "n_demos": n_demos,
+        "train_loss": result.train_loss, "valid_loss": result.valid_loss, "train_seconds": result.seconds,
+        "history": json.dumps(result.history),
+    })
+    return path
+
+
+def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[str] | None = None, n: int = 50,
+                    seed: int = 0, workers: int | None = None, record_frames: bool = False) -> list[dict]:
+    """Success rate over `n` seeded rollouts per variant; rows upserted into results/policies.csv."""
+    from fgbench.policy import load_policy
+
+    spec = get_task(task)
+    variants = variants or list(spec.variants)
+    policy = load_policy(policy_path)
+    rows = []
+    for variant in variants:
+        config = CollectConfig(task, modality, variant, n=n, seed=seed, fixed_length=False, record_frames=record_frames)
+        path = collect(policy_path, config, workers=workers)
+        rollouts = load_rollouts(path, with_frames=False)
+        successes = sum(r.success for r in rollouts)
+        seconds = sum(r.meta["seconds"] for r in rollouts)
+        steps = sum(len(r) for r in rollouts)
+        rows.append({
+            "task": task, "modality": modality, "variant": variant, "rollouts": n, "successes": successes,
+            "success_rate": round(successes / n, 4), "eval_seeds": f"{seed}-{seed + n - 1}",
+            "policy_hash": cache.file_hash(policy_path), "n_demos": policy.extra.get("n_demos"),
+            "train_steps": policy.config.steps, "train_seconds": round(policy.extra.get("train_seconds", 0.0), 1),
+            "valid_loss": round(policy.extra.get("valid_loss", float("nan")), 5),
+            "rollout_steps_per_s_per_worker": round(steps / seconds, 1),
+            "policy_config_hash": cache.config_hash(asdict(replace(policy.config))),
+            **provenance(),
+        })
+    upsert_rows(results_dir() / "policies.csv", rows, key=["task", "modality", "variant"])
+    return rows

@@ -1,0 +1,38 @@
+"""What every result row records about how it was made: commit, versions, command, time."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import subprocess
+import sys
+from functools import lru_cache
+from pathlib import Path
+
+from fgbench.envcheck import versions
+
+
+@lru_cache(maxsize=1)
+def git_commit() -> str:
+    """HEAD of the fgbench checkout, with '+dirty' if tracked files differ; 'unknown' outside git."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def provenance() -> dict:
+    v = versions()
+    return {
+        "git_commit": git_commit(),
+        "command": " ".join(["fgbench", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("fgbench") else " ".join(sys.argv),
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "python": v["python"],
+        "robosuite": v["robosuite"],
+        "mujoco": v["mujoco"],
+        "torch": v["torch"],
+        "numpy": v["numpy"],
+    }
