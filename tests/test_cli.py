@@ -30,7 +30,7 @@ def test_list_detectors_and_profiles():
 
 
 def test_unbuilt_commands_say_so_and_fail():
-    for command in ("demos", "train-policy", "collect", "run", "leaderboard", "report"):
+    for command in ("run", "leaderboard", "report"):
         result = runner.invoke(app, [command, "--all"])
         assert result.exit_code != 0
         assert "not built yet" in result.output
@@ -66,3 +66,19 @@ obs_keys = ["object"]
     assert result.exit_code == 0 and "my_task" in result.output
     result = runner.invoke(app, ["--task-file", str(tmp_path / "missing.toml"), "list", "tasks"])
     assert result.exit_code == 2 and "does not exist" in result.output
+
+
+def test_demos_import_reports_what_is_wrong(tmp_path):
+    (tmp_path / "x.hdf5").write_text("junk")
+    result = runner.invoke(app, ["demos", "import", str(tmp_path / "x.hdf5")])
+    assert result.exit_code == 2 and "truncated, corrupt or not HDF5" in result.output
+
+
+def test_demos_without_task_or_subcommand_explains():
+    result = runner.invoke(app, ["demos"])
+    assert result.exit_code == 2 and "give --task" in result.output
+
+
+def test_train_policy_unknown_task():
+    result = runner.invoke(app, ["train-policy", "--task", "stack"])
+    assert result.exit_code == 2 and "unknown task 'stack'" in result.output

@@ -1,0 +1,120 @@
+"""Demos -> policy -> rollouts on a tiny Lift setup (seconds, not minutes)."""
+
+import numpy as np
+import pytest
+import torch
+
+from fgbench.demos import DemoConfig, generate_demos, load_demos
+from fgbench.errors import FgbenchError
+from fgbench.hdf5io import validate
+from fgbench.pipeline import policy_config
+from fgbench.policy import BCPolicy, load_policy, train_policy
+from fgbench.rollout import CollectConfig, collect, load_rollouts
+
+KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
+
+
+@pytest.fixture(scope="module")
+def lift_demos(tmp_path_factory):
+    path, stats = generate_demos(DemoConfig("lift", n=3), workers=1,
+                                 out=tmp_path_factory.mktemp("demos") / "lift.hdf5")
+    return path, stats
+
+
+@pytest.fixture(scope="module")
+def lift_policy(lift_demos, tmp_path_factory):
+    path, _ = lift_demos
+    config = policy_config("lift", "low_dim", steps=150, batch_size=64)
+    result = train_policy(config, load_demos(path, KEYS, "train"), load_demos(path, KEYS, "valid"))
+    return result, result.policy.save(tmp_path_factory.mktemp("policy") / "lift.pt")
+
+
+def test_demos_are_successful_robomimic_episodes(lift_demos):
+    path, stats = lift_demos
+    summary = validate(path)
+    assert summary["demos"] == 3 and summary["masks"] == {"train": 2, "valid": 1}
+    assert stats["expert_successes"] == 3 and stats["expert_attempts"] >= 3
+    for ep in load_demos(path, KEYS):
+        assert ep.rewards[-1] == 1.0 and ep.dones[-1] == 1  # ends just after success
+        assert np.all(np.abs(ep.actions) <= 1.0)
+
+
+def test_policy_encode_decode_shapes_low_dim_and_image():
+    config = policy_config("lift", "low_dim")
+    dims = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
+    stats = {k: (np.zeros(d), np.ones(d)) for k, d in dims.items()}
+    policy = BCPolicy(config, dims, stats)
+    obs = {k: torch.zeros(5, d) for k, d in dims.items()}
+    h = policy.encode(obs)
+    assert h.shape == (5, config.hidden_dim)
+    a = policy.decode(h)
+    assert a.shape == (5, 7) and torch.all(a.abs() <= 1)
+
+    config = policy_config("lift", "image", conv_channels=(8, 8, 8))
+    dims = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+    policy = BCPolicy(config, dims, {k: (np.zeros(d), np.ones(d)) for k, d in dims.items()})
+    obs = {k: torch.zeros(2, d) for k, d in dims.items()}
+    obs.update({k: torch.randint(0, 255, (2, 84, 84, 3), dtype=torch.uint8) for k in config.image_keys})
+    assert config.image_keys == ("agentview_image", "robot0_eye_in_hand_image")
+    assert policy.encode(obs).shape == (2, config.hidden_dim)
+    assert policy.decode(policy.encode(obs)).shape == (2, 7)
+
+
+def test_training_fits_the_demos_and_checkpoint_round_trips(lift_policy, lift_demos):
+    result, path = lift_policy
+    assert result.history[-1]["train_loss"] < result.history[0]["train_loss"]
+    loaded = load_policy(path)
+    ep = load_demos(lift_demos[0], KEYS)[0]
+    obs = {k: ep.obs[k][3] for k in KEYS}
+    np.testing.assert_allclose(loaded.act(obs)[0], result.policy.act(obs)[0], rtol=0, atol=0)
+
+
+def test_bad_checkpoints_fail_clearly(tmp_path):
+    with pytest.raises(FgbenchError, match="does not exist"):
+        load_policy(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(FgbenchError, match="not a readable fgbench policy checkpoint"):
+        load_policy(tmp_path / "junk.pt")
+
+
+@pytest.fixture(scope="module")
+def short_rollouts(lift_policy, tmp_path_factory):
+    _, policy_path = lift_policy
+    config = CollectConfig("lift", n=2, seed=7, horizon=25, record_frames=True)
+    out = tmp_path_factory.mktemp("rollouts")
+    return policy_path, config, collect(policy_path, config, workers=1, out=out / "a.hdf5")
+
+
+def test_rollout_features_are_the_policy_hidden_state_and_action(short_rollouts):
+    policy_path, _, path = short_rollouts
+    policy = load_policy(policy_path)
+    for rollout in load_rollouts(path):
+        assert len(rollout) == 25  # fixed length: runs to the horizon
+        obs = {k: torch.as_tensor(v) for k, v in rollout.obs.items()}
+        with torch.no_grad():
+            h = policy.encode(obs).numpy()
+            a = policy.decode(torch.as_tensor(h)).numpy()
+        np.testing.assert_allclose(rollout.features[:, :policy.config.hidden_dim], h, atol=1e-5)
+        np.testing.assert_allclose(rollout.features[:, policy.config.hidden_dim:], a, atol=1e-5)
+        assert rollout.frames.shape == (25, 84, 84, 3) and rollout.frames.dtype == np.uint8
+        assert rollout.meta["variant"] == "in_domain" and rollout.meta["seed"] in (7, 8)
+    from fgbench.hdf5io import read_dataset
+
+    for ep in read_dataset(path):  # the stored actions are the decoded ones
+        np.testing.assert_allclose(ep.actions[:, :7],
+                                   load_rollouts(path)[int(ep.attrs["seed"]) - 7].features[:, -7:], atol=1e-5)
+
+
+def test_collection_is_deterministic_across_runs_and_worker_counts(short_rollouts, tmp_path):
+    policy_path, config, first = short_rollouts
+    again = collect(policy_path, config, workers=2, out=tmp_path / "b.hdf5")
+    for a, b in zip(load_rollouts(first), load_rollouts(again)):
+        np.testing.assert_array_equal(a.features, b.features)
+        np.testing.assert_array_equal(a.frames, b.frames)
+        assert a.success == b.success
+
+
+def test_collect_rejects_a_policy_of_another_task(short_rollouts, tmp_path):
+    policy_path, _, _ = short_rollouts
+    with pytest.raises(FgbenchError, match="is a lift/low_dim policy, not can/low_dim"):
+        collect(policy_path, CollectConfig("can", n=1), workers=1, out=tmp_path / "x.hdf5")
