@@ -183,9 +183,9 @@ def demos_evaluate(
 ) -> None:
     """Measure each expert's success rate over N seeded episodes; writes results/experts.csv."""
     from fgbench.demos import evaluate_expert
-    from fgbench.experts import EXPERTS
+    from fgbench.experts import expert_names
 
-    tasks = EXPERTS.names() if task == ["all"] else task
+    tasks = expert_names() if task == ["all"] else task
     for t in tasks:
         row = _guard(evaluate_expert, t, n=n, workers=workers)
         console.print(f"{t}: {row['successes']}/{row['episodes']} ({row['success_rate']:.0%})")
@@ -241,10 +241,37 @@ def collect_cmd(
     console.print(str(path), highlight=False)
 
 
-@app.command("run", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def run() -> None:
-    """Run the detection protocol for a task/detector, or the whole grid with --all. [not built yet]"""
-    _not_built("run", "the detection protocol (FailGuard issue) and the full grid (run --all issue).")
+@app.command("run")
+def run(
+    task: Optional[List[str]] = typer.Option(None, "--task", "-t", help="Task(s) (default with --all: the profile's)."),
+    modality: Optional[List[str]] = typer.Option(None, "--modality", "-m", help="low_dim and/or image."),
+    detector: Optional[List[str]] = typer.Option(None, "--detector", "-d", help="Detector(s) (default: the profile's)."),
+    all_: bool = typer.Option(False, "--all", help="Every task and modality of the profile."),
+    profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
+    workers: Optional[int] = typer.Option(None, help="Rollout worker processes (default: 2)."),
+    force: bool = typer.Option(False, help="Re-evaluate detectors even if their results are cached."),
+) -> None:
+    """Run the detection protocol: `fgbench run --task lift --detector failguard`, or the profile's grid with --all."""
+    from fgbench.profile import PROFILES
+    from fgbench.protocols.detection import run_detection, summary
+    from fgbench.taskspec import MODALITIES
+
+    prof = _guard(PROFILES.get, profile)
+    if not all_ and not task:
+        err_console.print("error: give --task (one of: " + ", ".join(_task_names()) + ") or --all")
+        raise typer.Exit(2)
+    cells = []
+    for mod in modality or (list(MODALITIES) if all_ else ["low_dim"]):
+        for t in task or prof.tasks(mod):
+            cells.append((t, mod))
+    detectors = detector or list(prof.detectors)
+    for t, mod in cells:
+        path = _guard(run_detection, t, mod, detectors, prof, seeds=None if seeds is None else list(range(seeds)),
+                      workers=workers, force=force, log=lambda m: console.print(m, highlight=False))
+        table = summary(path, t, mod)
+        console.print(f"[bold]{t} / {mod}[/] (pooled test set; mean, std over seeds)  -> {path}")
+        console.print(table.round(3).to_string(), highlight=False)
 
 
 @app.command("leaderboard", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})

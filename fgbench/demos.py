@@ -16,7 +16,7 @@ import numpy as np
 from fgbench import cache
 from fgbench.envs import EnvConfig, TaskEnv
 from fgbench.errors import FgbenchError
-from fgbench.experts import EXPERTS
+from fgbench.experts import get_expert
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
 from fgbench.taskspec import get_task
@@ -51,7 +51,7 @@ def run_expert_episode(job: tuple[EnvConfig, int]) -> tuple[int, Episode | None,
     start = time.perf_counter()
     env = _worker_env(config)
     obs = env.reset(seed)
-    expert = EXPERTS.get(config.task)(env.env)
+    expert = get_expert(config.task)(env.env)
     keys = list(obs)
     record = {k: [] for k in keys}
     actions, rewards, states, nexts = [], [], [], {k: [] for k in keys}
@@ -96,7 +96,7 @@ def _expert_version(task: str) -> str:
     """The expert's source, so that editing an expert invalidates its cached demos."""
     import inspect
 
-    return cache.config_hash(inspect.getsource(inspect.getmodule(EXPERTS.get(task))))
+    return cache.config_hash(inspect.getsource(inspect.getmodule(get_expert(task))))
 
 
 def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | None = None,
@@ -105,7 +105,7 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
     spec = get_task(config.task)
     spec.variant(config.variant)
     spec.modality(config.modality)
-    EXPERTS.get(config.task)  # clear error if the task has no expert
+    get_expert(config.task)  # clear error if the task has no expert
     path = Path(out) if out else demo_path(config)
     if path.exists() and not force:
         return path, dict(read_stats(path))
@@ -159,7 +159,7 @@ def evaluate_expert(task: str, n: int = 50, workers: int | None = None) -> dict:
     from fgbench.results import results_dir, upsert_rows
 
     config = EnvConfig(task, "in_domain", "low_dim")
-    EXPERTS.get(task)
+    get_expert(task)
     jobs = [(config, DEMO_SEED_OFFSET + i) for i in range(n)]
     results = run_parallel(run_expert_episode, jobs, workers=workers, description=f"expert {task}")
     successes = [ep for _, ep, _ in results if ep is not None]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from importlib import resources
 
 from fgbench.errors import SpecError
@@ -15,27 +15,40 @@ class Profile:
     name: str
     description: str
     low_dim_tasks: tuple[str, ...]
-    image_tasks: tuple[str, ...]
-    detector_seeds: int
+    image_tasks: tuple[str, ...] = ()
+    detectors: tuple[str, ...] = ("failguard", "mahalanobis", "knn", "episode_length", "random")
+    detector_seeds: int = 3
+    demos: int = 50  # expert demos per policy
+    train_rollouts: int = 50  # in-domain rollouts; detectors train on their successes
+    calib_rollouts: int = 40  # in-domain rollouts; their successes calibrate the threshold
+    test_rollouts: int = 30  # per condition
+    record_frames: bool = False  # detector-camera frames for low_dim rollouts (image detectors need them)
+    alpha: float = 0.05  # nominal false-alarm rate of the calibrated threshold
+    horizon: dict = field(default_factory=dict)  # task -> fixed rollout length, if not the task's
+    detector_config: dict = field(default_factory=dict)  # detector -> constructor overrides
+    policy_config: dict = field(default_factory=dict)  # modality -> PolicyConfig overrides
     source: str = ""
+
+    def tasks(self, modality: str) -> tuple[str, ...]:
+        return self.low_dim_tasks if modality == "low_dim" else self.image_tasks
 
     @classmethod
     def parse(cls, table: dict, source: str) -> "Profile":
-        allowed = {"name", "description", "low_dim_tasks", "image_tasks", "detector_seeds"}
+        allowed = {f.name for f in fields(cls)} - {"source"}
         unknown = set(table) - allowed
         if unknown:
             raise SpecError(f"{source}: unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
-        try:
-            return cls(
-                name=str(table["name"]),
-                description=str(table.get("description", "")),
-                low_dim_tasks=tuple(table["low_dim_tasks"]),
-                image_tasks=tuple(table.get("image_tasks", ())),
-                detector_seeds=int(table.get("detector_seeds", 3)),
-                source=source,
-            )
-        except KeyError as exc:
-            raise SpecError(f"{source}: missing required key {exc}") from None
+        for key in ("name", "low_dim_tasks"):
+            if key not in table:
+                raise SpecError(f"{source}: missing required key {key!r}")
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+        values.setdefault("description", "")
+        return cls(**values, source=source)
+
+    def with_overrides(self, **overrides) -> "Profile":
+        from dataclasses import replace
+
+        return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def _load_builtin_profiles() -> None:

@@ -36,6 +36,22 @@ class CollectConfig:
     post_success_steps: int = 10  # when not fixed_length: steps kept after the first success
     horizon: int | None = None  # default: the task's
     record_frames: bool = True  # detector-camera frames, also for low_dim policies
+    disturbance: str | None = None  # a disturbance of the task file, applied on top of the variant
+
+    @property
+    def condition(self) -> str:
+        return self.variant + (f"+{self.disturbance}" if self.disturbance else "")
+
+
+def displace(env: TaskEnv, joint: str, offset) -> dict:
+    """Move the object on free joint `joint` by `offset`, stop it, and return fresh observations
+    (without the refresh the policy would act on the pre-jump pose for one step)."""
+    sim = env.env.sim
+    qpos = sim.data.get_joint_qpos(joint).copy()
+    qpos[:3] += np.asarray(offset)
+    sim.data.set_joint_qpos(joint, qpos)
+    sim.data.set_joint_qvel(joint, np.zeros(6))
+    return env.refresh()
 
 
 _WORKER: dict = {}
@@ -60,20 +76,30 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
     horizon = config.horizon or env.spec.horizon
     start = time.perf_counter()
     obs = env.reset(seed)
+    disturbance = env.spec.disturbance(config.disturbance) if config.disturbance else None
+    noise_rng = np.random.default_rng([seed, 1])  # disturbance noise: seeded, independent of the env's rng
     keys = list(policy.config.obs_keys) + list(policy.config.image_keys)
     record = {k: [] for k in keys}
     frames, feats, actions, rewards, states, succ = [], [], [], [], [], []
     first_success = None
     for t in range(horizon):
+        if disturbance is not None and disturbance.kind == "displace" and t == disturbance.start:
+            obs = displace(env, disturbance.joint, disturbance.offset)
         states.append(env.get_state())
         for k in keys:
             record[k].append(obs[k])
         if config.record_frames:
             frames.append(env.frame())
         action, h = policy.act(obs)
-        feats.append(np.concatenate([h, action]).astype(np.float32))
-        obs, reward, success = env.step(action)
-        actions.append(action)
+        feats.append(np.concatenate([h, action]).astype(np.float32))  # the policy's own action
+        executed = action
+        if disturbance is not None and disturbance.kind == "action_noise" and \
+                disturbance.start <= t < disturbance.start + disturbance.duration:
+            executed = action.copy()
+            executed[list(disturbance.dims)] += noise_rng.normal(0.0, disturbance.sigma, len(disturbance.dims))
+            executed = np.clip(executed, -1.0, 1.0)
+        obs, reward, success = env.step(executed)
+        actions.append(executed)
         rewards.append(reward)
         if success and first_success is None:
             first_success = t
@@ -99,7 +125,10 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
             "task": config.task,
             "variant": config.variant,
             "modality": config.modality,
-            "condition": config.variant,
+            "condition": config.condition,
+            "disturbance": config.disturbance or "",
+            "disturbance_start": disturbance.start if disturbance else -1,
+            "action_dim": len(action),
             "seed": seed,
             "policy_hash": policy_hash,
             "seconds": time.perf_counter() - start,
@@ -108,7 +137,7 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
 
 
 def rollout_path(policy_path: Path, config: CollectConfig) -> Path:
-    name = f"{config.task}-{config.modality}-{config.variant}"
+    name = f"{config.task}-{config.modality}-{config.condition}"
     return cache.artifact_path("rollouts", name, config, cache.file_hash(policy_path))
 
 
@@ -118,6 +147,8 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
     spec = get_task(config.task)
     spec.variant(config.variant)
     spec.modality(config.modality)
+    if config.disturbance:
+        spec.disturbance(config.disturbance)
     policy_path = Path(policy_path)
     policy = load_policy(policy_path)
     if policy.config.task != config.task or policy.config.modality != config.modality:
@@ -131,7 +162,7 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
     phash = cache.file_hash(policy_path)
     jobs = [(str(policy_path), phash, config, config.seed + i) for i in range(config.n)]
     episodes = run_parallel(run_policy_episode, jobs, workers=workers,
-                            description=f"rollouts {config.task}/{config.modality}/{config.variant}",
+                            description=f"rollouts {config.task}/{config.modality}/{config.condition}",
                             rate=lambda ep: f"{len(ep) / ep.attrs['seconds']:.0f} steps/s")
     env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
     with TaskEnv(env_config) as env:

@@ -150,6 +150,47 @@ class VariantSpec:
 
 
 @dataclass(frozen=True)
+class DisturbanceSpec:
+    """A seeded mid-episode disturbance, applied on top of a variant.
+
+    kind "action_noise": Gaussian noise of std `sigma` added to the executed action on `dims`
+        during steps [start, start + duration).
+    kind "displace": at step `start`, the object on free joint `joint` jumps by `offset` (m) and
+        stops (velocity zeroed); observations are refreshed before the policy acts again.
+    """
+
+    name: str
+    kind: str
+    start: int
+    description: str = ""
+    dims: tuple[int, ...] = ()
+    sigma: float = 0.0
+    duration: int = 0
+    joint: str = ""
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @classmethod
+    def parse(cls, where: str, name: str, table: dict) -> "DisturbanceSpec":
+        kind = table.get("kind")
+        common = {"kind", "start", "description"}
+        if kind == "action_noise":
+            _check_keys(where, table, common | {"dims", "sigma", "duration"}, common | {"dims", "sigma", "duration"})
+            if float(table["sigma"]) <= 0 or int(table["duration"]) <= 0:
+                raise SpecError(f"{where}: sigma and duration must be positive")
+            return cls(name, kind, int(table["start"]), str(table.get("description", "")),
+                       dims=tuple(int(d) for d in table["dims"]), sigma=float(table["sigma"]),
+                       duration=int(table["duration"]))
+        if kind == "displace":
+            _check_keys(where, table, common | {"joint", "offset"}, common | {"joint", "offset"})
+            offset = table["offset"]
+            if not (isinstance(offset, list) and len(offset) == 3):
+                raise SpecError(f"{where}.offset: expected [dx, dy, dz] in metres, got {offset!r}")
+            return cls(name, kind, int(table["start"]), str(table.get("description", "")), joint=str(table["joint"]),
+                       offset=tuple(float(v) for v in offset))
+        raise SpecError(f"{where}: kind must be 'action_noise' or 'displace', got {kind!r}")
+
+
+@dataclass(frozen=True)
 class ModalitySpec:
     name: str
     obs_keys: tuple[str, ...]  # robomimic's names ("object" is robosuite's "object-state")
@@ -167,8 +208,28 @@ class TaskSpec:
     env_kwargs: dict
     modalities: dict[str, ModalitySpec]
     variants: dict[str, VariantSpec]
+    disturbances: dict[str, DisturbanceSpec] = field(default_factory=dict)
     frame_camera: str = "agentview"  # the camera whose frames image-based detectors see
     source: str = ""
+
+    def disturbance(self, name: str) -> DisturbanceSpec:
+        try:
+            return self.disturbances[name]
+        except KeyError:
+            raise UnknownNameError(f"disturbance of task {self.name!r}", name, self.disturbances) from None
+
+    @property
+    def conditions(self) -> list[str]:
+        """Every failure source: each variant, and each disturbance applied in-domain."""
+        return list(self.variants) + [f"{IN_DOMAIN}+{d}" for d in self.disturbances]
+
+    def split_condition(self, condition: str) -> tuple[str, str | None]:
+        """'variant' or 'variant+disturbance' -> (variant, disturbance or None), both checked."""
+        variant, _, disturbance = condition.partition("+")
+        self.variant(variant)
+        if disturbance:
+            self.disturbance(disturbance)
+        return variant, disturbance or None
 
     def variant(self, name: str) -> VariantSpec:
         try:
@@ -190,7 +251,7 @@ class TaskSpec:
     def parse(cls, table: dict, source: str = "") -> "TaskSpec":
         where = source or "task file"
         allowed = {"name", "env_name", "robots", "horizon", "description", "env_kwargs", "modalities", "variants",
-                   "frame_camera"}
+                   "disturbances", "frame_camera"}
         _check_keys(where, table, allowed, {"name", "env_name", "robots", "horizon", "modalities", "variants"})
         name = str(table["name"])
         horizon = table["horizon"]
@@ -235,6 +296,10 @@ class TaskSpec:
                 parts.append(variants[part])
             variants[var_name] = VariantSpec.compose(vwhere, var_name, parts, str(var.get("description", "")))
 
+        disturbances = {
+            d_name: DisturbanceSpec.parse(f"{where}.disturbances.{d_name}", d_name, d)
+            for d_name, d in table.get("disturbances", {}).items()
+        }
         return cls(
             name=name,
             env_name=str(table["env_name"]),
@@ -244,6 +309,7 @@ class TaskSpec:
             env_kwargs=dict(table.get("env_kwargs", {})),
             modalities=modalities,
             variants=variants,
+            disturbances=disturbances,
             frame_camera=str(table.get("frame_camera", "agentview")),
             source=source,
         )

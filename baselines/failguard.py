@@ -1,0 +1,386 @@
+"""FailGuard: failure detection learned from success rollouts only (the paper's §4, appendix C/D).
+
+Input per step is f_t = [h_t, a_t], the policy's hidden state and action, standardised with the
+statistics of the training successes. Negatives are simulated: for each success trajectory j and
+feature dimension k, σ_jk² = var_t f_tk (over that trajectory's own steps), and
+
+    f⁻_t = f⁺_t + ε_t,   ε_tk ~ N(0, σ_jk²)   drawn independently per step and dimension,
+
+c negatives per positive window. A linear map to `hidden_dim`, a learned positional embedding and
+a decoder-only (causal) transformer turn the window of the most recent steps into an embedding e
+(the output at the window's last step); a linear head maps e to a logit ŷ. The loss is
+
+    L = L_cont(e⁺, e⁻) + α · L_BCE(ŷ, y),   y = 0 for f⁺, 1 for f⁻ (failure-prone),
+
+and the score of a step is σ(ŷ) of the window ending there. The paper names the contrastive term
+without its formula; two standard choices are offered (`contrastive=`):
+
+  "supcon" (default; Khosla et al. 2020, anchored on successes), over the batch B of embeddings
+      zᵢ = eᵢ/‖eᵢ‖ with labels yᵢ:
+          L = mean_{i: yᵢ=0}  -1/|P(i)| Σ_{p∈P(i)} log( exp(zᵢ·z_p/τ) / Σ_{a≠i} exp(zᵢ·z_a/τ) ),
+      P(i) = {p ≠ i : y_p = 0}. Successes pull together and push simulated failures away; the
+      failures are not anchors (see supcon_loss for why).
+  "infonce": for each positive window j, anchor z⁺_j, positive z⁺ of another success window in
+      the batch, negatives its own c augmentations:
+      L = mean_j -log( exp(z⁺_j·z⁺_π(j)/τ) / (exp(z⁺_j·z⁺_π(j)/τ) + Σ_i exp(z⁺_j·z⁻_ji/τ)) ).
+  "none": the "without contrastive loss" ablation.
+
+Model selection (early stopping) uses only a held-out part of the *training successes* and their
+augmentations: never a test rollout. Every ablation of the paper's Table 4 is a config switch
+(ABLATIONS below); the oracle "mixed data" needs real failures and declares so.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, replace
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fgbench.data import Frame, Rollout
+from fgbench.detector import Detector, register_detector
+from fgbench.errors import FgbenchError
+
+NOISE_KINDS = ("trajectory", "fixed_large", "fixed_small", "timestep", "uniform", "laplace")
+CONTRASTIVE_KINDS = ("supcon", "infonce", "none")
+TRAIN_ON = ("successes", "all_trajectories", "mixed")
+
+
+@dataclass(frozen=True)
+class FailGuardConfig:
+    # model (paper, appendix C: hidden_dim 512, 4 layers x 8 heads; 6 layers for the real robot)
+    hidden_dim: int = 512
+    layers: int = 4
+    heads: int = 8
+    ffn_dim: int = 2048
+    dropout: float = 0.1
+    # 32 steps = 1.6 s at 20 Hz: long enough to see a grasp or a slip unfold, short enough that a
+    # step costs ~20 ms on one CPU thread at the paper's size (DESIGN §4).
+    window: int = 32
+    # augmentation
+    negatives_per_positive: int = 4  # c: 4 gives the contrastive term several negatives per anchor at 5x the batch
+    noise: str = "trajectory"
+    noise_scale: float = 1.0  # multiplies σ (1.0 = the paper)
+    fixed_sigma_large: float = 1.0  # "fixed large noise" ablation, in standardised units
+    fixed_sigma_small: float = 0.1  # "fixed small noise" ablation
+    augment_actions: bool = True  # noise on [h, a] (Fig. 1); False = on h only (§4.2's wording)
+    # loss
+    contrastive: str = "supcon"
+    # The paper gives no temperature. 0.5, because at 0.1 a small model's embedding collapsed
+    # (all cosines -> 0.93) and its BCE head stayed at chance (measured on synthetic trajectories).
+    temperature: float = 0.5
+    alpha: float = 1.0  # weight of the BCE term
+    use_bce: bool = True
+    train_on: str = "successes"
+    # optimisation (paper: Adam, lr 1e-4, weight decay 0.01)
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    batch_size: int = 64  # positive windows per step (each with c negatives)
+    steps: int = 2000
+    eval_every: int = 200
+    patience: int = 4  # evaluations without improvement before stopping
+    valid_fraction: float = 0.2  # of training trajectories, held out for model selection
+
+    def validate(self) -> None:
+        if self.noise not in NOISE_KINDS:
+            raise FgbenchError(f"failguard noise {self.noise!r} unknown; choose from {NOISE_KINDS}")
+        if self.contrastive not in CONTRASTIVE_KINDS:
+            raise FgbenchError(f"failguard contrastive {self.contrastive!r} unknown; choose from {CONTRASTIVE_KINDS}")
+        if self.train_on not in TRAIN_ON:
+            raise FgbenchError(f"failguard train_on {self.train_on!r} unknown; choose from {TRAIN_ON}")
+        if self.contrastive == "none" and not self.use_bce:
+            raise FgbenchError("failguard needs at least one loss term (contrastive or BCE)")
+        if self.hidden_dim % self.heads:
+            raise FgbenchError(f"hidden_dim {self.hidden_dim} must be divisible by heads {self.heads}")
+
+
+# The paper's Table 4, each as a change of the default config.
+ABLATIONS: dict[str, dict] = {
+    "fixed_large_noise": {"noise": "fixed_large"},
+    "fixed_small_noise": {"noise": "fixed_small"},
+    "timestep_noise": {"noise": "timestep"},
+    "uniform_noise": {"noise": "uniform"},
+    "laplace_noise": {"noise": "laplace"},
+    "all_trajectories": {"train_on": "all_trajectories"},
+    "no_contrastive": {"contrastive": "none"},
+    "no_bce": {"use_bce": False},
+    "mixed_data_oracle": {"train_on": "mixed"},
+}
+
+
+class FailGuardNet(nn.Module):
+    def __init__(self, feature_dim: int, cfg: FailGuardConfig):
+        super().__init__()
+        self.window = cfg.window
+        self.input_map = nn.Linear(feature_dim, cfg.hidden_dim)
+        self.position = nn.Embedding(cfg.window, cfg.hidden_dim)
+        layer = nn.TransformerEncoderLayer(cfg.hidden_dim, cfg.heads, cfg.ffn_dim, cfg.dropout, batch_first=True,
+                                           norm_first=True)
+        self.transformer = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(cfg.hidden_dim)
+        self.head = nn.Linear(cfg.hidden_dim, 1)
+        self.register_buffer("causal", nn.Transformer.generate_square_subsequent_mask(cfg.window), persistent=False)
+
+    def embed_all(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, L, D) windows starting at position 0 -> (B, L, hidden) causal embeddings: the
+        output at position p depends on steps 0..p only, so right-padding never leaks."""
+        length = x.shape[1]
+        h = self.input_map(x) + self.position.weight[:length]
+        return self.norm(self.transformer(h, mask=self.causal[:length, :length], is_causal=True))
+
+    def forward(self, x: torch.Tensor, last: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Embedding e and logit ŷ at each window's last real step (`last`: (B,) indices)."""
+        e = self.embed_all(x)[torch.arange(len(x)), last]
+        return e, self.head(e).squeeze(-1)
+
+
+def supcon_loss(z: torch.Tensor, labels: torch.Tensor, tau: float) -> torch.Tensor:
+    """Supervised contrastive loss with the successes (label 0) as anchors.
+
+    Simulated failures are only pushed away from successes, never pulled towards each other:
+    noise in every direction is no class to cluster, and asking it to be one collapses the
+    embedding (measured: cos(e+, e-) -> 0.94 and the BCE head at chance).
+    """
+    z = F.normalize(z, dim=-1)
+    sim = z @ z.T / tau
+    n = len(z)
+    self_mask = torch.eye(n, dtype=torch.bool)
+    sim = sim.masked_fill(self_mask, -1e9)
+    log_prob = sim - torch.logsumexp(sim, dim=1, keepdim=True)
+    anchors = labels == 0
+    positive = (labels[:, None] == labels[None, :]) & ~self_mask & anchors[:, None]
+    counts = positive.sum(1)
+    keep = counts > 0
+    return -((log_prob * positive).sum(1)[keep] / counts[keep]).mean()
+
+
+def infonce_loss(z_pos: torch.Tensor, z_neg: torch.Tensor, tau: float) -> torch.Tensor:
+    """z_pos: (B, d); z_neg: (B, c, d)."""
+    z_pos, z_neg = F.normalize(z_pos, dim=-1), F.normalize(z_neg, dim=-1)
+    other = z_pos.roll(1, dims=0)  # another success window of the batch as the positive
+    pos = (z_pos * other).sum(-1, keepdim=True) / tau
+    neg = torch.einsum("bd,bcd->bc", z_pos, z_neg) / tau
+    logits = torch.cat([pos, neg], dim=1)
+    return F.cross_entropy(logits, torch.zeros(len(z_pos), dtype=torch.long))
+
+
+class _Trajectories:
+    """Standardised training trajectories, with what each noise kind needs precomputed."""
+
+    def __init__(self, feats: list[np.ndarray], labels: list[int], cfg: FailGuardConfig, k_hidden: int):
+        self.feats = [torch.as_tensor(f, dtype=torch.float32) for f in feats]
+        self.labels = labels  # 0 success (positive), 1 real failure (oracle only)
+        self.cfg = cfg
+        self.sigma = [f.std(0, unbiased=False) for f in self.feats]  # per trajectory, per dimension
+        dim = self.feats[0].shape[1]
+        self.noise_mask = torch.ones(dim)
+        if not cfg.augment_actions:
+            self.noise_mask[k_hidden:] = 0.0
+        if cfg.noise == "timestep":  # σ_kt over trajectories at the same step index (ablation)
+            longest = max(len(f) for f in self.feats)
+            padded = torch.full((len(self.feats), longest, dim), float("nan"))
+            for i, f in enumerate(self.feats):
+                padded[i, : len(f)] = f
+            mean = torch.nanmean(padded, 0)
+            self.sigma_t = torch.sqrt(torch.nanmean((padded - mean) ** 2, 0)).nan_to_num(0.0)
+        # sample windows in proportion to trajectory length
+        self.lengths = np.array([len(f) for f in self.feats])
+
+    def sample(self, n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """n windows: (n, W, D) right-padded, last index, trajectory index, end step."""
+        W = self.cfg.window
+        traj = rng.choice(len(self.feats), size=n, p=self.lengths / self.lengths.sum())
+        end = np.array([rng.integers(0, self.lengths[j]) for j in traj])
+        x = torch.zeros(n, W, self.feats[0].shape[1])
+        last = torch.zeros(n, dtype=torch.long)
+        for i, (j, t) in enumerate(zip(traj, end)):
+            start = max(0, t - W + 1)
+            win = self.feats[j][start : t + 1]
+            x[i, : len(win)] = win
+            last[i] = len(win) - 1
+        return x, last, torch.as_tensor(traj), torch.as_tensor(end)
+
+    def augment(self, x: torch.Tensor, last: torch.Tensor, traj: torch.Tensor, end: torch.Tensor, c: int,
+                gen: torch.Generator) -> torch.Tensor:
+        """c noisy copies of each window: (n, c, W, D)."""
+        cfg = self.cfg
+        n, W, D = x.shape
+        if cfg.noise in ("trajectory", "uniform", "laplace"):
+            sigma = torch.stack([self.sigma[j] for j in traj.tolist()])[:, None, None, :]  # (n,1,1,D)
+        elif cfg.noise == "fixed_large":
+            sigma = torch.full((n, 1, 1, D), cfg.fixed_sigma_large)
+        elif cfg.noise == "fixed_small":
+            sigma = torch.full((n, 1, 1, D), cfg.fixed_sigma_small)
+        else:  # timestep: σ at each window step's own episode step index
+            steps = (end[:, None] - last[:, None] + torch.arange(W)[None]).clamp(0, len(self.sigma_t) - 1)
+            sigma = self.sigma_t[steps][:, None]  # (n,1,W,D)
+        shape = (n, c, W, D)
+        if cfg.noise == "uniform":  # same variance: U(-√3σ, √3σ)
+            eps = (torch.rand(shape, generator=gen) * 2 - 1) * math.sqrt(3.0)
+        elif cfg.noise == "laplace":  # same variance: Laplace(0, σ/√2)
+            u = torch.rand(shape, generator=gen) - 0.5
+            eps = -torch.sign(u) * torch.log1p(-2 * u.abs()) / math.sqrt(2.0)
+        else:
+            eps = torch.randn(shape, generator=gen)
+        noisy = x[:, None] + cfg.noise_scale * sigma * eps * self.noise_mask
+        valid = (torch.arange(W)[None, :] <= last[:, None]).float()[:, None, :, None]
+        return noisy * valid  # keep the padding zero
+
+
+@register_detector("failguard")
+class FailGuard(Detector):
+    consumes = "features"
+
+    def __init__(self, seed: int = 0, **config):
+        super().__init__(seed=seed)
+        self.cfg = replace(FailGuardConfig(), **config)
+        self.cfg.validate()
+        self.needs_failures = self.cfg.train_on in ("all_trajectories", "mixed")
+        self.net: FailGuardNet | None = None
+        self.history: list[dict] = []
+
+    # -- training -------------------------------------------------------------------------------
+    def _standardise_fit(self, successes: Sequence[Rollout]) -> None:
+        stacked = np.concatenate([r.features for r in successes]).astype(np.float64)
+        self.mean = stacked.mean(0)
+        self.std = np.maximum(stacked.std(0), 1e-6)
+
+    def _standardise(self, f: np.ndarray) -> np.ndarray:
+        if f.shape[-1] != len(self.mean):
+            raise FgbenchError(f"failguard was trained on {len(self.mean)}-d features, got {f.shape[-1]}-d; "
+                               "score rollouts of the policy it was trained for")
+        return ((f - self.mean) / self.std).astype(np.float32)
+
+    def fit(self, train: Sequence[Rollout]) -> None:
+        cfg = self.cfg
+        successes = [r for r in train if r.success]
+        failures = [r for r in train if not r.success]
+        if len(successes) < 2:
+            raise FgbenchError(f"failguard needs at least 2 training successes, got {len(successes)}")
+        if cfg.train_on == "mixed" and not failures:
+            raise FgbenchError("the mixed-data oracle needs real failures in the training rollouts")
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        gen = torch.Generator().manual_seed(self.seed)
+        self._standardise_fit(successes)
+        self.k_hidden = train[0].features.shape[1] - int(train[0].meta.get("action_dim", 0) or 0)
+
+        positives = list(successes) + (failures if cfg.train_on == "all_trajectories" else [])
+        order = rng.permutation(len(positives))
+        n_valid = max(1, int(round(cfg.valid_fraction * len(positives))))
+        valid_idx, train_idx = order[:n_valid], order[n_valid:]
+        std = lambda rs: [self._standardise(r.features) for r in rs]  # noqa: E731
+        pos_train = _Trajectories(std([positives[i] for i in train_idx]), [0] * len(train_idx), cfg, self.k_hidden)
+        pos_valid = _Trajectories(std([positives[i] for i in valid_idx]), [0] * len(valid_idx), cfg, self.k_hidden)
+        real_fail = _Trajectories(std(failures), [1] * len(failures), cfg, self.k_hidden) if cfg.train_on == "mixed" else None
+
+        net = FailGuardNet(train[0].features.shape[1], cfg)
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        # a fixed validation batch: held-out successes and their augmentations
+        vgen = torch.Generator().manual_seed(self.seed + 1)
+        vrng = np.random.default_rng(self.seed + 1)
+        vbatch = self._batch(pos_valid, None, 128, vrng, vgen)
+
+        best, best_state, bad = float("inf"), None, 0
+        start = time.perf_counter()
+        for step in range(1, cfg.steps + 1):
+            net.train()
+            loss, _ = self._loss(net, *self._batch(pos_train, real_fail, cfg.batch_size, rng, gen))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                net.eval()
+                with torch.no_grad():
+                    vloss, vacc = self._loss(net, *vbatch)
+                self.history.append({"step": step, "train_loss": loss.item(), "valid_loss": vloss.item(),
+                                     "valid_accuracy": vacc, "seconds": time.perf_counter() - start})
+                if vloss.item() < best - 1e-4:
+                    best, best_state, bad = vloss.item(), copy.deepcopy(net.state_dict()), 0
+                else:
+                    bad += 1
+                    if bad >= cfg.patience:
+                        break
+        net.load_state_dict(best_state)
+        net.eval()
+        self.net = net
+        if not cfg.use_bce:  # score by distance to the success prototype (the head was never trained)
+            with torch.no_grad():
+                x, last, *_ = pos_train.sample(1024, np.random.default_rng(self.seed + 2))
+                self.prototype = F.normalize(F.normalize(net(x, last)[0], dim=-1).mean(0), dim=0)
+        self.train_seconds = time.perf_counter() - start
+
+    def _batch(self, pos: _Trajectories, real_fail: _Trajectories | None, n: int, rng, gen):
+        c = self.cfg.negatives_per_positive
+        x, last, traj, end = pos.sample(n, rng)
+        neg = pos.augment(x, last, traj, end, c, gen).flatten(0, 1)
+        neg_last = last.repeat_interleave(c)
+        if real_fail is not None:  # oracle: real failure windows join the negatives
+            fx, flast, *_ = real_fail.sample(n, rng)
+            neg, neg_last = torch.cat([neg, fx]), torch.cat([neg_last, flast])
+        return x, last, neg, neg_last
+
+    def _loss(self, net, x, last, neg, neg_last):
+        cfg = self.cfg
+        c = cfg.negatives_per_positive
+        e, logits = net(torch.cat([x, neg]), torch.cat([last, neg_last]))
+        n = len(x)
+        labels = torch.cat([torch.zeros(n), torch.ones(len(neg))])
+        loss = torch.zeros(())
+        if cfg.use_bce:  # mean over each class, so c negatives per positive do not swamp the positives
+            bce = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+            loss = loss + cfg.alpha * 0.5 * (bce[:n].mean() + bce[n:].mean())
+        if cfg.contrastive == "supcon":
+            loss = loss + supcon_loss(e, labels, cfg.temperature)
+        elif cfg.contrastive == "infonce":
+            loss = loss + infonce_loss(e[:n], e[n : n + n * c].view(n, c, -1), cfg.temperature)
+        accuracy = ((logits > 0).float() == labels).float().mean().item()
+        return loss, accuracy
+
+    # -- scoring --------------------------------------------------------------------------------
+    def _score_embeddings(self, e: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        if self.cfg.use_bce:
+            return torch.sigmoid(logits)
+        return (1 - F.normalize(e, dim=-1) @ self.prototype) / 2
+
+    def reset(self) -> None:
+        if self.net is None:
+            raise FgbenchError("failguard is not fitted: call fit() before scoring")
+        self._window: deque = deque(maxlen=self.cfg.window)
+
+    @torch.no_grad()
+    def step(self, frame: Frame) -> float:
+        self._window.append(self._standardise(np.asarray(frame.features, dtype=np.float64)))
+        x = torch.as_tensor(np.stack(self._window))[None]
+        e, logit = self.net(x, torch.tensor([len(self._window) - 1]))
+        return float(self._score_embeddings(e, logit)[0])
+
+    @torch.no_grad()
+    def score(self, rollout: Rollout) -> np.ndarray:
+        """All windows at once: the first W steps share one causal pass; later steps need their own
+        window (positions restart at 0 for every window, as in streaming)."""
+        if self.net is None:
+            raise FgbenchError("failguard is not fitted: call fit() before scoring")
+        f = torch.as_tensor(self._standardise(rollout.features.astype(np.float64)))
+        T, W = len(f), self.cfg.window
+        scores = np.empty(T)
+        head = f[: min(W, T)][None]
+        e = self.net.embed_all(head)[0]
+        scores[: min(W, T)] = self._score_embeddings(e, self.net.head(e).squeeze(-1)).numpy()
+        if T > W:
+            windows = f.unfold(0, W, 1).permute(0, 2, 1)[1:]  # windows ending at W .. T-1
+            for i in range(0, len(windows), 256):
+                chunk = windows[i : i + 256]
+                e, logit = self.net(chunk, torch.full((len(chunk),), W - 1))
+                scores[W + i : W + i + len(chunk)] = self._score_embeddings(e, logit).numpy()
+        return scores
+
+    def describe(self) -> dict:
+        return asdict(self.cfg)

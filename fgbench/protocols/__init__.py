@@ -1,0 +1,1 @@
+"""Protocols that score detectors: detection (this package's `detection`), restart, timing, ablation."""

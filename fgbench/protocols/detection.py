@@ -1,0 +1,203 @@
+"""The detection protocol: every detector trained, calibrated and tested on the same rollouts.
+
+Rollout sets (seeded, cached, fixed-length by default so length carries no label):
+    train  in-domain rollouts; detectors fit on their successes (oracles also see the failures)
+    calib  in-domain rollouts; their successes set the alarm threshold (split conformal, level α)
+    test   `test_rollouts` per condition: every variant of the task, and every disturbance in-domain
+
+Label = task failure (1) / success (0); a rollout's score is the max of its per-step scores.
+Pools: `pooled` (all test rollouts), `<cond>_vs_in_domain` (that condition's failures against
+in-domain successes: "did something change") and `<cond>_within` (failures against successes of
+the same condition: failure prediction proper). Pools with fewer than MIN_CLASS_COUNT of either
+class are flagged insufficient and are not ranked.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fgbench import cache, metrics as M
+from fgbench.data import Rollout
+from fgbench.detector import get_detector
+from fgbench.hdf5io import atomic_path
+from fgbench.pipeline import ensure_policy
+from fgbench.profile import Profile
+from fgbench.provenance import provenance
+from fgbench.results import results_dir, upsert_rows
+from fgbench.rollout import CollectConfig, collect, load_rollouts
+from fgbench.taskspec import IN_DOMAIN, get_task
+
+SEED_BASE = {"train": 10_000, "calib": 20_000, "test": 30_000}  # disjoint seed ranges per split
+MIN_CLASS_COUNT = 20
+PREFIX_QUANTILES = (0.25, 0.5, 0.75)
+LATENCY_STEPS = 100
+RESULT_KEY = ["task", "modality", "detector", "seed", "pool", "metric"]
+
+
+@dataclass
+class RolloutSets:
+    train: list[Rollout]
+    calib: list[Rollout]
+    test: list[Rollout]
+    files: dict[str, str]  # split/condition -> file hash
+
+    @property
+    def conditions(self) -> list[str]:
+        return list(dict.fromkeys(r.meta["condition"] for r in self.test))
+
+
+def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None) -> RolloutSets:
+    spec = get_task(task)
+    policy = ensure_policy(task, modality, n_demos=profile.demos, workers=workers,
+                           **profile.policy_config.get(modality, {}))
+    common = dict(fixed_length=True, horizon=profile.horizon.get(task),
+                  record_frames=profile.record_frames or modality == "image")
+    files, loaded = {}, {}
+    plan = [("train", IN_DOMAIN, None, profile.train_rollouts), ("calib", IN_DOMAIN, None, profile.calib_rollouts)]
+    plan += [("test", *spec.split_condition(c), profile.test_rollouts) for c in spec.conditions]
+    for split, variant, disturbance, n in plan:
+        config = CollectConfig(task, modality, variant, n=n, seed=SEED_BASE[split], disturbance=disturbance, **common)
+        path = collect(policy, config, workers=workers)
+        key = split if split != "test" else f"test/{config.condition}"
+        files[key] = cache.file_hash(path)
+        loaded[key] = load_rollouts(path, with_frames=common["record_frames"])
+    test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
+    files["policy"] = cache.file_hash(policy)
+    return RolloutSets(loaded["train"], loaded["calib"], test, files)
+
+
+def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
+    """Pool name -> indices into `test`."""
+    cond = np.array([r.meta["condition"] for r in test])
+    fail = np.array([not r.success for r in test])
+    pools = {"pooled": np.arange(len(test))}
+    for c in dict.fromkeys(cond):
+        if c != IN_DOMAIN:
+            pools[f"{c}_vs_in_domain"] = np.flatnonzero((cond == c) & fail | (cond == IN_DOMAIN) & ~fail)
+        pools[f"{c}_within"] = np.flatnonzero(cond == c)
+    return pools
+
+
+def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int]) -> dict[str, M.Value]:
+    traj = M.trajectory_scores(step_scores)
+    out = {
+        "auroc": M.auroc(labels, traj),
+        "auprc": M.auprc(labels, traj),
+        "prevalence": M.Value(M.prevalence(labels)),  # = the AUPRC of a detector that knows nothing
+        "tpr_at_fpr_1": M.tpr_at_fpr(labels, traj, 0.01),
+        "tpr_at_fpr_5": M.tpr_at_fpr(labels, traj, 0.05),
+    }
+    if np.isfinite(threshold):
+        out.update(M.thresholded(labels, traj, threshold))
+        out.update(M.detection_times(step_scores, labels, threshold))
+    for name, cut in cutoffs.items():
+        out[name] = M.auroc(labels, M.trajectory_scores(step_scores, upto=cut))
+    return out
+
+
+def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> list[dict]:
+    """Fit one detector with one seed, score calib and test, and return tidy result rows."""
+    cls = get_detector(detector)
+    config = profile.detector_config.get(detector, {})
+    base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector, "seed": seed,
+            "detector_config": json.dumps(config, sort_keys=True), "rollout_files": json.dumps(sets.files)}
+    reason = cls.unavailable_reason(**config)
+    if reason is not None:
+        return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"), "reason": reason}]
+    det = cls(seed=seed, **config)
+    train = sets.train if det.needs_failures else [r for r in sets.train if r.success]
+    start = time.perf_counter()
+    det.fit(train)
+    fit_seconds = time.perf_counter() - start
+    calib = [r for r in sets.calib if r.success]
+    calib_max = M.trajectory_scores([det.score(r) for r in calib])
+    tau = M.conformal_threshold(calib_max, profile.alpha)
+    test_scores = [det.score(r) for r in sets.test]
+    # per-step latency of streaming, as a monitor in the control loop would run it
+    probe = sets.test[0]
+    det.reset()
+    t0 = time.perf_counter()
+    n_probe = min(LATENCY_STEPS, len(probe))
+    for t in range(n_probe):
+        det.step(probe.frame(t))
+    latency_ms = (time.perf_counter() - t0) * 1000 / n_probe
+    # common-prefix cut-offs: quantiles of the calibration successes' first-success times
+    first = [r.first_success_step for r in calib if r.first_success_step is not None]
+    cutoffs = {f"prefix_auroc_q{int(q * 100)}": int(np.quantile(first, q)) + 1 for q in PREFIX_QUANTILES} if first else {}
+
+    labels_all = np.array([0 if r.success else 1 for r in sets.test])
+    rows = [
+        {**base, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason},
+        {**base, "pool": "all", "metric": "calibration_successes", "value": float(len(calib)), "reason": ""},
+        {**base, "pool": "all", "metric": "step_latency_ms", "value": latency_ms, "reason": ""},
+        {**base, "pool": "all", "metric": "fit_seconds", "value": fit_seconds, "reason": ""},
+        {**base, "pool": "all", "metric": "training_rollouts", "value": float(len(train)), "reason": ""},
+    ]
+    for name, cut in cutoffs.items():
+        rows.append({**base, "pool": "all", "metric": f"{name}_cutoff_step", "value": float(cut), "reason": ""})
+    # false alarms on OoD rollouts that still succeeded
+    ood_ok = [i for i, r in enumerate(sets.test) if r.success and r.meta["condition"] != IN_DOMAIN]
+    if np.isfinite(tau.value) and ood_ok:
+        rate = float(np.mean([M.trajectory_scores([test_scores[i]])[0] > tau.value for i in ood_ok]))
+        rows.append({**base, "pool": "pooled", "metric": "ood_success_false_alarm_rate", "value": rate, "reason": ""})
+    for pool, idx in _pools(sets.test).items():
+        labels = labels_all[idx]
+        n_fail, n_success = int(labels.sum()), int(len(labels) - labels.sum())
+        counts = {"n_fail": n_fail, "n_success": n_success,
+                  "insufficient": bool(min(n_fail, n_success) < MIN_CLASS_COUNT)}
+        for metric, v in _metric_rows(labels, [test_scores[i] for i in idx], tau.value, cutoffs).items():
+            rows.append({**base, "pool": pool, "metric": metric, "value": v.value, "reason": v.reason, **counts})
+    _save_scores(task, modality, detector, seed, sets, test_scores, tau.value)
+    return rows
+
+
+def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau) -> None:
+    """Per-step test scores, for plots (score curves, restart figures)."""
+    path = cache.artifact_path("scores", f"{task}-{modality}-{detector}-s{seed}", sets.files, suffix=".npz")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(
+                f, threshold=tau, success=np.array([r.success for r in sets.test]),
+                condition=np.array([r.meta["condition"] for r in sets.test]),
+                **{f"scores_{i}": s for i, s in enumerate(scores)})
+
+
+def run_detection(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
+                  workers: int | None = None, log=print, force: bool = False) -> Path:
+    """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV."""
+    spec = get_task(task)
+    spec.modality(modality)
+    for d in detectors:
+        get_detector(d)  # fail fast on an unknown name, before any rollout
+    sets = collect_sets(task, modality, profile, workers=workers)
+    seeds = list(range(profile.detector_seeds)) if seeds is None else seeds
+    out = results_dir() / profile.name / "detection.csv"
+    prov = provenance()
+    for detector in detectors:
+        for seed in seeds:
+            key = cache.artifact_path("detections", f"{task}-{modality}-{detector}-s{seed}", sets.files,
+                                      profile.detector_config.get(detector, {}), profile.alpha, suffix=".json")
+            if key.exists() and not force:
+                rows = json.loads(key.read_text())
+            else:
+                log(f"{task}/{modality}: {detector} seed {seed}")
+                rows = evaluate(detector, seed, sets, profile, task, modality)
+                with atomic_path(key) as tmp:
+                    tmp.write_text(json.dumps(rows))
+            upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
+    return out
+
+
+def summary(path: Path, task: str, modality: str, pool: str = "pooled"):
+    """mean ± std over seeds of AUROC and AUPRC per detector, for the CLI's closing table."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    df = df[(df.task == task) & (df.modality == modality) & (df.pool == pool) & df.metric.isin(["auroc", "auprc"])]
+    return df.groupby(["detector", "metric"])["value"].agg(["mean", "std", "count"]).unstack("metric")
+
