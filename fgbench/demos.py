@@ -93,10 +93,12 @@ def demo_path(config: DemoConfig) -> Path:
 
 
 def _expert_version(task: str) -> str:
-    """The expert's source, so that editing an expert invalidates its cached demos."""
+    """The expert's source and the shared servo code, so that editing either invalidates cached demos."""
     import inspect
 
-    return cache.config_hash(inspect.getsource(inspect.getmodule(get_expert(task))))
+    from fgbench.experts import base
+
+    return cache.config_hash(inspect.getsource(inspect.getmodule(get_expert(task))), inspect.getsource(base))
 
 
 def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | None = None,
