@@ -1,0 +1,123 @@
+"""Protocol validity: disturbances, fixed-length rollouts, pools, the insufficient flag, sanity detectors."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from fgbench import metrics as M
+from fgbench.data import Rollout
+from fgbench.detector import get_detector
+from fgbench.envs import make_env
+from fgbench.protocols.detection import MIN_CLASS_COUNT, _pools
+from fgbench.rollout import displace
+
+
+def test_displacement_moves_the_object_and_refreshes_observations():
+    with make_env("lift") as env:
+        obs = env.reset(3)
+        before = env.raw_obs["cube_pos"].copy()
+        fresh = displace(env, "cube_joint0", (0.0, 0.05, 0.0))
+        np.testing.assert_allclose(env.raw_obs["cube_pos"], before + [0, 0.05, 0], atol=1e-9)
+        np.testing.assert_allclose(fresh["object"][:3], before + [0, 0.05, 0], atol=1e-9)  # not stale
+        assert not np.allclose(fresh["object"][:3], obs["object"][:3])
+        np.testing.assert_array_equal(env.env.sim.data.get_joint_qvel("cube_joint0"), np.zeros(6))
+
+
+@pytest.fixture(scope="module")
+def disturbed(tmp_path_factory):
+    """Two short rollouts each of in-domain, displaced and noisy Lift, from a tiny policy."""
+    from fgbench.demos import DemoConfig, generate_demos, load_demos
+    from fgbench.pipeline import policy_config
+    from fgbench.policy import train_policy
+    from fgbench.rollout import CollectConfig, collect, load_rollouts
+
+    tmp = tmp_path_factory.mktemp("disturbed")
+    demos, _ = generate_demos(DemoConfig("lift", n=3), workers=1, out=tmp / "demos.hdf5")
+    keys = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
+    policy = train_policy(policy_config("lift", "low_dim", steps=100, batch_size=64),
+                          load_demos(demos, keys), []).policy.save(tmp / "p.pt")
+    out = {}
+    for disturbance in (None, "displace_object", "action_noise"):
+        cfg = CollectConfig("lift", n=2, seed=5, horizon=40, record_frames=False, disturbance=disturbance)
+        out[disturbance] = load_rollouts(collect(policy, cfg, workers=1, out=tmp / f"{disturbance}.hdf5"))
+    return out
+
+
+def test_disturbances_are_recorded_and_applied_at_their_step(disturbed):
+    clean, moved, noisy = disturbed[None], disturbed["displace_object"], disturbed["action_noise"]
+    for r in moved:
+        assert r.meta["condition"] == "in_domain+displace_object" and r.meta["disturbance_start"] == 25
+    for a, b in zip(clean, moved):  # same seed: identical until the jump, then the cube is 5 cm away
+        np.testing.assert_array_equal(a.obs["object"][:25], b.obs["object"][:25])
+        np.testing.assert_allclose(b.obs["object"][25, 1] - a.obs["object"][25, 1], 0.05, atol=0.01)
+    for a, b in zip(clean, noisy):  # noise starts at step 15: features identical before, differ after
+        assert noisy[0].meta["disturbance_start"] == 15
+        np.testing.assert_array_equal(a.features[:16], b.features[:16])
+        assert not np.array_equal(a.features[16:35], b.features[16:35])
+
+
+def test_fixed_length_rollouts_keep_the_first_success_time(disturbed):
+    for r in disturbed[None]:
+        assert len(r) == 40  # ran to the horizon
+        if r.success:
+            assert 0 <= r.first_success_step < 40
+
+
+def _synthetic(lengths_fail, lengths_ok, seed=0):
+    rng = np.random.default_rng(seed)
+    make = lambda n, ok: Rollout(features=rng.normal(size=(n, 3)), success=ok, meta={"condition": "in_domain"})  # noqa
+    return [make(n, False) for n in lengths_fail] + [make(n, True) for n in lengths_ok]
+
+
+def _auroc(detector, rollouts):
+    det = get_detector(detector)(seed=0)
+    det.fit([r for r in rollouts if r.success])
+    labels = [0 if r.success else 1 for r in rollouts]
+    return M.auroc(labels, M.trajectory_scores([det.score(r) for r in rollouts])).value
+
+
+def test_episode_length_wins_when_only_length_differs_and_is_chance_at_fixed_length():
+    stop_at_success = _synthetic([200] * 25, list(range(40, 90, 2)))
+    assert _auroc("episode_length", stop_at_success) == 1.0
+    fixed = _synthetic([200] * 25, [200] * 25)
+    assert _auroc("episode_length", fixed) == pytest.approx(0.5)
+    assert abs(_auroc("random", fixed) - 0.5) < 0.2
+
+
+def test_pools_and_the_insufficient_flag():
+    def r(cond, ok):
+        return Rollout(features=np.zeros((2, 1)), success=ok, meta={"condition": cond})
+
+    test = [r("in_domain", True)] * 3 + [r("in_domain", False)] + [r("ood_x", False)] * 2 + [r("ood_x", True)]
+    pools = _pools(test)
+    assert set(pools) == {"pooled", "in_domain_within", "ood_x_vs_in_domain", "ood_x_within"}
+    assert list(pools["ood_x_vs_in_domain"]) == [0, 1, 2, 4, 5]  # ood failures + in-domain successes
+    assert list(pools["ood_x_within"]) == [4, 5, 6]
+    assert MIN_CLASS_COUNT == 20
+
+
+def test_smoke_run_end_to_end(tmp_path, monkeypatch):
+    """`fgbench run --task lift --profile smoke` from an empty cache writes every metric row."""
+    from typer.testing import CliRunner
+
+    from fgbench.cli import app
+
+    monkeypatch.setenv("FGBENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results"))
+    result = CliRunner().invoke(app, ["run", "--task", "lift", "--profile", "smoke", "--workers", "1"],
+                                env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    df = pd.read_csv(tmp_path / "results" / "smoke" / "detection.csv")
+    assert set(df.detector) == {"failguard", "mahalanobis", "knn", "episode_length", "random"}
+    pooled = df[(df.pool == "pooled") & (df.metric == "auroc")]
+    assert len(pooled) == 5
+    assert {"git_commit", "torch", "robosuite", "rollout_files", "detector_config"} <= set(df.columns)
+    assert df[df.metric == "insufficient"].empty and df.insufficient.dropna().astype(bool).any()  # smoke is tiny
+    conds = {p.replace("_within", "") for p in df.pool if p.endswith("_within")}
+    assert {"in_domain", "ood_far_position", "in_domain+action_noise", "in_domain+displace_object"} <= conds
+    # every undefined metric says why
+    undefined = df[df.value.isna() & (df.metric != "not_run")]
+    assert undefined.reason.notna().all() and (undefined.reason.astype(str).str.len() > 0).all()
+    # a second run reuses every cached stage and evaluation
+    again = CliRunner().invoke(app, ["run", "--task", "lift", "--profile", "smoke", "--workers", "1"])
+    assert again.exit_code == 0 and "failguard seed 0" not in again.output
