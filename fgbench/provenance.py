@@ -13,11 +13,13 @@ from fgbench.envcheck import versions
 
 @lru_cache(maxsize=1)
 def git_commit() -> str:
-    """HEAD of the fgbench checkout, with '+dirty' if tracked files differ; 'unknown' outside git."""
+    """HEAD of the fgbench checkout, with '+dirty' if tracked source files differ; 'unknown' outside git.
+    results/ and leaderboard.md are outputs, not code: writing them does not make a checkout dirty."""
     root = Path(__file__).resolve().parent.parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":(exclude)results", ":(exclude)leaderboard.md"], cwd=root,
                                capture_output=True, text=True, check=True)
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
