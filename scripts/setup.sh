@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Sets up fgbench on a fresh machine: system libraries for offscreen MuJoCo rendering, a virtual
-# environment in .venv, the CPU torch wheel, then fgbench itself (editable) with its test extras.
+# environment in .venv, torch + torchvision, then fgbench itself (editable) with its test extras.
 # Safe to re-run: it skips what is already in place.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,9 +27,9 @@ fi
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)
 
-# 3. torch first, from the local CPU wheel: anything that pulls torch later then finds it satisfied
-#    instead of downloading a multi-GB CUDA build.
-.venv/bin/python -c 'import torch' 2>/dev/null || "${PIP[@]}" install torch==2.13.0
+# 3. torch and torchvision first, as the matching pair pinned in pyproject.toml (see the comment
+#    there), so nothing installed later pulls a different torch.
+"${PIP[@]}" install torch==2.14.1 torchvision==0.29.1
 
 # 4. fgbench (editable, so a git pull needs no reinstall) with its test extras.
 "${PIP[@]}" install -e '.[test]'
