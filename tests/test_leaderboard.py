@@ -1,0 +1,102 @@
+"""leaderboard.md from results tables alone: aggregation, ranking rules, not-run reasons, errors."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from fgbench import leaderboard as lb
+from fgbench.errors import FgbenchError
+from fgbench.results import upsert_rows
+
+PROV = {"git_commit": "abc123", "command": "fgbench run --task lift", "created": "2026-12-14T00:00:00+00:00",
+        "torch": "2.14.1", "robosuite": "1.5.2", "mujoco": "3.9.0", "python": "3.11.7"}
+
+
+def _rows(detector, seed, auroc, n_fail=30, n_success=40, task="lift"):
+    base = {"task": task, "modality": "low_dim", "profile": "t", "detector": detector, "seed": seed,
+            "detector_config": json.dumps({}), **PROV}
+    counts = {"n_fail": n_fail, "n_success": n_success, "insufficient": min(n_fail, n_success) < 20}
+    return [
+        {**base, "pool": "pooled", "metric": "auroc", "value": auroc, "reason": "", **counts},
+        {**base, "pool": "pooled", "metric": "auprc", "value": auroc / 2, "reason": "", **counts},
+        {**base, "pool": "all", "metric": "step_latency_ms", "value": 0.5, "reason": ""},
+        {**base, "pool": "ood_x_vs_in_domain", "metric": "auroc", "value": auroc, "reason": "",
+         "n_fail": 5, "n_success": 40, "insufficient": True},
+    ]
+
+
+def _write(tmp_path, rows, name="detection"):
+    upsert_rows(tmp_path / "t" / f"{name}.csv", rows, key=["task", "modality", "detector", "seed", "pool", "metric"])
+
+
+def test_means_over_seeds_best_method_in_bold_and_sanity_never_ranked(tmp_path):
+    rows = _rows("failguard", 0, 0.70) + _rows("failguard", 1, 0.80) + _rows("knn", 0, 0.60)
+    rows += _rows("episode_length", 0, 0.95)  # a sanity detector beating everyone is shown, not ranked
+    _write(tmp_path, rows)
+    text = lb.build(tmp_path, "t")
+    assert "**0.750 ± 0.071**" in text  # failguard: mean ± sample std of 0.70 and 0.80
+    assert "**0.950" not in text and "0.950" in text
+    assert "paper 1.000" in text  # the paper's lift low-dim FailGuard AUROC beside ours
+    assert "30 failures, 40 successes" in text
+    assert "fgbench run --task lift" in text and "abc123" in text
+
+
+def test_insufficient_pools_are_shown_but_not_ranked(tmp_path):
+    _write(tmp_path, _rows("failguard", 0, 0.9, n_fail=5) + _rows("knn", 0, 0.6, n_fail=5))
+    text = lb.build(tmp_path, "t")
+    assert "insufficient: not ranked" in text
+    table_rows = [line for line in text.splitlines() if line.startswith(("| failguard", "| knn"))]
+    assert table_rows and not any("**" in line for line in table_rows)
+    assert "| ood_x_vs_in_domain | 5 / 40 | insufficient | insufficient |" in text
+
+
+def test_not_run_detectors_get_their_reason_not_a_score(tmp_path):
+    rows = _rows("failguard", 0, 0.8)
+    rows.append({"task": "lift", "modality": "low_dim", "detector": "anomalyclip", "seed": 0, "pool": "all",
+                 "metric": "not_run", "value": np.nan, "reason": "weights missing: put ViT-L-14-336 in ~/w", **PROV})
+    _write(tmp_path, rows)
+    text = lb.build(tmp_path, "t")
+    assert "- `anomalyclip`: weights missing: put ViT-L-14-336 in ~/w" in text
+    assert "| anomalyclip |" not in text
+
+
+def test_output_is_deterministic_and_written_atomically(tmp_path):
+    _write(tmp_path, _rows("failguard", 0, 0.8))
+    out = tmp_path / "board.md"
+    lb.write(tmp_path, "t", out)
+    first = out.read_text()
+    lb.write(tmp_path, "t", out)
+    assert out.read_text() == first
+    assert not list(tmp_path.glob(".board.md.*"))
+
+
+def test_missing_or_corrupt_results_say_what_to_run(tmp_path):
+    with pytest.raises(FgbenchError, match="fgbench run --all --profile t"):
+        lb.build(tmp_path, "t")
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "detection.csv").write_bytes(b"\xff\xfe\x00garbage\x00\n\"unclosed")
+    with pytest.raises(FgbenchError, match="not a readable results table"):
+        lb.build(tmp_path, "t")
+
+
+def test_ablation_table_sits_beside_the_paper_table_4(tmp_path):
+    _write(tmp_path, _rows("failguard", 0, 0.8))
+    rows = []
+    for name, v in (("full", 0.8), ("no_bce", 0.6)):
+        for r in _rows("failguard", 0, v, task="square"):
+            rows.append({**r, "modality": "image", "ablation": name})
+    upsert_rows(tmp_path / "t" / "ablation.csv", rows, key=["task", "modality", "ablation", "seed", "pool", "metric"])
+    text = lb.build(tmp_path, "t")
+    section = text.split("## FailGuard ablations")[1]
+    assert "| no_bce | 0.600 | 0.300 | 0.803 / 0.890 |" in section
+    assert "| full | 0.800 | 0.400 | 0.996 / 0.999 |" in section
+
+
+def test_paper_reference_covers_every_task_and_modality():
+    ref = lb.paper_reference()
+    for modality in ("low_dim", "image"):
+        assert set(ref["detection"][modality]) == {"lift", "can", "square", "tool_hang", "transport"}
+        for values in ref["detection"][modality].values():
+            assert set(values) == {"failguard", "deep_svdd", "lstm_ed", "simplenet", "anomalyclip", "saa_plus"}
