@@ -56,3 +56,34 @@ _FILE_HASHES: dict[tuple, str] = {}
 def artifact_path(stage: str, name: str, *parts, suffix: str = ".hdf5") -> Path:
     """Where `stage`'s artifact for (parts) lives: <cache>/<stage>/<name>-<hash><suffix>."""
     return cache_root() / stage / f"{name}-{config_hash(stage, *parts)}{suffix}"
+
+
+def entries(stage: str | None = None) -> list[dict]:
+    """Every artifact in the cache (optionally one stage's): stage, name, path, bytes, mtime, and
+    whether it is an unfinished write (`*.partial`, left behind by a killed run)."""
+    root = cache_root()
+    out = []
+    for stage_dir in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
+        if stage and stage_dir.name != stage:
+            continue
+        for path in sorted(stage_dir.iterdir()):
+            if path.is_file():
+                st = path.stat()
+                out.append({"stage": stage_dir.name, "name": path.name, "path": path, "bytes": st.st_size,
+                            "mtime": st.st_mtime, "partial": path.name.endswith(".partial")})
+    return out
+
+
+def gc(older_than_days: float | None = None, stage: str | None = None, dry_run: bool = False,
+       now: float | None = None) -> list[dict]:
+    """Delete unfinished writes, and (with `older_than_days`) artifacts written longer ago than that.
+    Anything deleted is recomputed by the next run that needs it. Returns what was (or would be) removed."""
+    import time
+
+    now = time.time() if now is None else now
+    doomed = [e for e in entries(stage)
+              if e["partial"] or (older_than_days is not None and now - e["mtime"] > older_than_days * 86400)]
+    if not dry_run:
+        for e in doomed:
+            e["path"].unlink(missing_ok=True)
+    return doomed

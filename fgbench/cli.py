@@ -274,10 +274,150 @@ def run(
         console.print(table.round(3).to_string(), highlight=False)
 
 
-@app.command("leaderboard", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def leaderboard() -> None:
-    """Regenerate leaderboard.md from results/. [not built yet]"""
-    _not_built("leaderboard", "tables from results/ (run --all issue).")
+@app.command("restart")
+def restart(
+    task: str = typer.Option(..., "--task", "-t", help="Task."),
+    modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
+    detector: Optional[List[str]] = typer.Option(None, "--detector", "-d", help="Monitoring detector(s) (default: failguard)."),
+    profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
+    episodes: Optional[int] = typer.Option(None, help="Seeded episodes (default: 2 x the profile's test_rollouts)."),
+    setting: Optional[List[str]] = typer.Option(None, "--setting", help="paper (disturbance only before the first "
+                                                "restart; default) and/or strict (drawn anew every attempt)."),
+    p_disturb: float = typer.Option(0.3, "--p-disturb", help="Probability of a disturbance per episode (attempt in strict)."),
+    max_restarts: int = typer.Option(2, help="Restarts allowed per episode."),
+    alpha: Optional[float] = typer.Option(None, help="Conformal level of tau (default: the profile's)."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
+    force: bool = typer.Option(False, help="Rerun the episodes even if cached."),
+) -> None:
+    """Restart experiment: stop at an alarm, reset, retry (at most twice) -> results/<profile>/restart.csv."""
+    from fgbench.profile import PROFILES
+    from fgbench.protocols.restart import run_restart, summary
+
+    prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
+    path = _guard(run_restart, task, modality, detector or ["failguard"], prof,
+                  seeds=None if seeds is None else list(range(seeds)), settings=setting or ["paper"],
+                  episodes=episodes, p=p_disturb, max_restarts=max_restarts, workers=workers, force=force,
+                  log=lambda m: console.print(m, highlight=False))
+    console.print(f"[bold]{task} / {modality}[/] restart (mean over seeds)  -> {path}")
+    console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
+
+
+@app.command("timing")
+def timing(
+    task: str = typer.Option(..., "--task", "-t", help="Task."),
+    modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
+    detector: Optional[List[str]] = typer.Option(None, "--detector", "-d", help="Detector(s) (default: the profile's)."),
+    profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
+    shift: str = typer.Option("displace_object", help="The task's disturbance injected as the OoD shift."),
+    slip: str = typer.Option("action_noise", help="The task's action-noise disturbance used as the transient slip "
+                                                 "('' to skip)."),
+    n: Optional[int] = typer.Option(None, "--n", help="Rollouts per case (default: the profile's test_rollouts)."),
+    recover_within: int = typer.Option(20, help="Steps after the slip within which the score should settle below tau."),
+    alpha: Optional[float] = typer.Option(None, help="Conformal level of tau (default: the profile's)."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
+) -> None:
+    """Timing: detection delay after an injected OoD shift, recovery after a slip -> results/<profile>/timing.csv."""
+    from fgbench.profile import PROFILES
+    from fgbench.protocols.timing import run_timing, summary
+
+    prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
+    path = _guard(run_timing, task, modality, detector or list(prof.detectors), prof,
+                  seeds=None if seeds is None else list(range(seeds)), shift=shift, slip=slip or None, n=n,
+                  within=recover_within, workers=workers, log=lambda m: console.print(m, highlight=False))
+    console.print(f"[bold]{task} / {modality}[/] timing (shift: failed rollouts; slip: recovered ones)  -> {path}")
+    console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
+
+
+@app.command("ablate")
+def ablate(
+    task: str = typer.Option(..., "--task", "-t", help="Task, e.g. square."),
+    modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
+    ablation: Optional[List[str]] = typer.Option(None, "--ablation", "-a", help="Ablation(s) (default: all of Table 4)."),
+    profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
+    workers: Optional[int] = typer.Option(None, help="Rollout worker processes (default: 2)."),
+    force: bool = typer.Option(False, help="Re-evaluate even if cached."),
+) -> None:
+    """FailGuard's Table-4 ablations on identical rollouts -> results/<profile>/ablation.csv."""
+    import pandas as pd
+
+    from fgbench.profile import PROFILES
+    from fgbench.protocols.ablation import run_ablation
+
+    prof = _guard(PROFILES.get, profile)
+    path = _guard(run_ablation, task, modality, prof, ablations=ablation,
+                  seeds=None if seeds is None else list(range(seeds)), workers=workers, force=force,
+                  log=lambda m: console.print(m, highlight=False))
+    df = pd.read_csv(path)
+    df = df[(df.task == task) & (df.modality == modality) & (df.pool == "pooled") & df.metric.isin(["auroc", "auprc"])]
+    table = df.groupby(["ablation", "metric"])["value"].agg(["mean", "std"]).unstack("metric")
+    console.print(f"[bold]{task} / {modality}[/] FailGuard ablations (pooled; mean, std over seeds)  -> {path}")
+    console.print(table.round(3).to_string(), highlight=False)
+
+
+cache_app = typer.Typer(help="Inspect or prune the artifact cache (FGBENCH_CACHE, default .fgbench_cache).",
+                        no_args_is_help=True)
+app.add_typer(cache_app, name="cache")
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+
+
+@cache_app.command("ls")
+def cache_ls(
+    stage: Optional[str] = typer.Option(None, help="Only this stage (demos, policies, rollouts, detections, ...)."),
+    files: bool = typer.Option(False, "--files", help="One line per artifact instead of per stage."),
+) -> None:
+    """What the cache holds, per stage (entries, size, unfinished writes)."""
+    from fgbench import cache
+
+    found = cache.entries(stage)
+    table = Table(title=f"cache {cache.cache_root()}")
+    if files:
+        for col in ("stage", "artifact", "size"):
+            table.add_column(col)
+        for e in found:
+            table.add_row(e["stage"], e["name"] + (" (unfinished)" if e["partial"] else ""), _size(e["bytes"]))
+    else:
+        for col in ("stage", "entries", "size", "unfinished"):
+            table.add_column(col)
+        for st in dict.fromkeys(e["stage"] for e in found):
+            mine = [e for e in found if e["stage"] == st]
+            table.add_row(st, str(len(mine)), _size(sum(e["bytes"] for e in mine)), str(sum(e["partial"] for e in mine)))
+    console.print(table)
+
+
+@cache_app.command("gc")
+def cache_gc(
+    older_than: Optional[float] = typer.Option(None, "--older-than", help="Also delete artifacts older than DAYS."),
+    stage: Optional[str] = typer.Option(None, help="Only this stage."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Show what would go, delete nothing."),
+) -> None:
+    """Delete unfinished writes (and, with --older-than, old artifacts); the next run recomputes what it needs."""
+    from fgbench import cache
+
+    removed = cache.gc(older_than_days=older_than, stage=stage, dry_run=dry_run)
+    verb = "would delete" if dry_run else "deleted"
+    console.print(f"{verb} {len(removed)} artifact(s), {_size(sum(e['bytes'] for e in removed))}", highlight=False)
+
+
+@app.command("leaderboard")
+def leaderboard(
+    profile: str = typer.Option("default", "--profile", "-p", help="Whose results: results/<profile>/."),
+    out: Path = typer.Option(Path("leaderboard.md"), "--out", "-o", help="Markdown file to write."),
+) -> None:
+    """Regenerate leaderboard.md from the tables under results/ (FGBENCH_RESULTS) alone."""
+    from fgbench import leaderboard as lb
+    from fgbench.results import results_dir
+
+    path = _guard(lb.write, results_dir(), profile, out)
+    console.print(f"wrote {path}", highlight=False)
 
 
 @app.command("report", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})

@@ -13,3 +13,26 @@ def fresh_task_registry(monkeypatch):
     registry = taskspec.Registry("task", loader=taskspec._load_builtin_tasks)
     monkeypatch.setattr(taskspec, "TASKS", registry)
     return registry
+
+
+@pytest.fixture
+def synthetic_sets():
+    """Detection-protocol rollout sets without a simulator: random-walk features, and failures
+    that jump by +3 in every dimension halfway through (easy to detect for any sane detector)."""
+    import numpy as np
+
+    from fgbench.data import Rollout
+    from fgbench.protocols.detection import RolloutSets
+
+    rng = np.random.default_rng(0)
+
+    def rollout(fail: bool) -> Rollout:
+        f = np.cumsum(rng.normal(0, 0.1, (30, 6)), 0)
+        if fail:
+            f[15:] += 3.0
+        return Rollout(features=f, success=not fail, meta={"condition": "in_domain", "action_dim": 2})
+
+    train = [rollout(i % 4 == 0) for i in range(12)]
+    calib = [rollout(False) for _ in range(10)]
+    test = [rollout(i % 2 == 0) for i in range(12)]
+    return RolloutSets(train, calib, test, files={"train": "t", "calib": "c", "test/in_domain": "x"})

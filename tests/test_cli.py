@@ -30,7 +30,7 @@ def test_list_detectors_and_profiles():
 
 
 def test_unbuilt_commands_say_so_and_fail():
-    for command in ("leaderboard", "report"):
+    for command in ("report",):
         result = runner.invoke(app, [command, "--all"])
         assert result.exit_code != 0
         assert "not built yet" in result.output

@@ -121,3 +121,9 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     # a second run reuses every cached stage and evaluation
     again = CliRunner().invoke(app, ["run", "--task", "lift", "--profile", "smoke", "--workers", "1"])
     assert again.exit_code == 0 and "failguard seed 0" not in again.output
+    # the leaderboard is regenerated from those results alone
+    board = tmp_path / "leaderboard.md"
+    result = CliRunner().invoke(app, ["leaderboard", "--profile", "smoke", "--out", str(board)])
+    assert result.exit_code == 0, result.output
+    text = board.read_text()
+    assert "### lift / low_dim" in text and "insufficient" in text and "fgbench run --task lift" in text

@@ -14,7 +14,9 @@ class are flagged insufficient and are not ranked.
 
 from __future__ import annotations
 
+import inspect
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +25,7 @@ import numpy as np
 
 from fgbench import cache, metrics as M
 from fgbench.data import Rollout
-from fgbench.detector import get_detector
+from fgbench.detector import Detector, get_detector
 from fgbench.hdf5io import atomic_path
 from fgbench.pipeline import ensure_policy
 from fgbench.profile import Profile
@@ -45,13 +47,17 @@ class RolloutSets:
     calib: list[Rollout]
     test: list[Rollout]
     files: dict[str, str]  # split/condition -> file hash
+    policy_path: str = ""  # the policy checkpoint the rollouts came from
 
     @property
     def conditions(self) -> list[str]:
         return list(dict.fromkeys(r.meta["condition"] for r in self.test))
 
 
-def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None) -> RolloutSets:
+def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
+                 include_test: bool = True) -> RolloutSets:
+    """The train, calib and (unless include_test=False: the restart and timing protocols need only
+    a fitted, calibrated detector) test sets of (task, modality), collected or found in the cache."""
     spec = get_task(task)
     policy = ensure_policy(task, modality, n_demos=profile.demos, workers=workers,
                            **profile.policy_config.get(modality, {}))
@@ -59,7 +65,8 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
                   record_frames=profile.record_frames or modality == "image")
     files, loaded = {}, {}
     plan = [("train", IN_DOMAIN, None, profile.train_rollouts), ("calib", IN_DOMAIN, None, profile.calib_rollouts)]
-    plan += [("test", *spec.split_condition(c), profile.test_rollouts) for c in spec.conditions]
+    if include_test:
+        plan += [("test", *spec.split_condition(c), profile.test_rollouts) for c in spec.conditions]
     for split, variant, disturbance, n in plan:
         config = CollectConfig(task, modality, variant, n=n, seed=SEED_BASE[split], disturbance=disturbance, **common)
         path = collect(policy, config, workers=workers)
@@ -68,7 +75,7 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
         loaded[key] = load_rollouts(path, with_frames=common["record_frames"])
     test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
     files["policy"] = cache.file_hash(policy)
-    return RolloutSets(loaded["train"], loaded["calib"], test, files)
+    return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy))
 
 
 def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
@@ -100,6 +107,34 @@ def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int])
     return out
 
 
+@dataclass
+class Calibrated:
+    """A detector fitted on the training rollouts, with its alarm threshold from the calibration successes."""
+
+    detector: Detector
+    threshold: M.Value  # tau: alarm when a step's score > tau
+    calib_scores: np.ndarray  # max score of each calibration success
+    fit_seconds: float
+    train: list[Rollout]  # what it was fitted on
+    calib: list[Rollout]  # the calibration successes
+
+
+def fit_and_calibrate(detector: str, seed: int, sets: RolloutSets, profile: Profile) -> Calibrated:
+    """Fit `detector` (seed `seed`, the profile's config) on the training successes (all training
+    rollouts for oracles) and set tau = the split-conformal threshold, at level `profile.alpha`, of the
+    calibration successes' max scores. The one definition of tau every protocol uses."""
+    cls = get_detector(detector)
+    det = cls(seed=seed, **profile.detector_config.get(detector, {}))
+    train = sets.train if det.needs_failures else [r for r in sets.train if r.success]
+    start = time.perf_counter()
+    det.fit(train)
+    fit_seconds = time.perf_counter() - start
+    calib = [r for r in sets.calib if r.success]
+    calib_max = M.trajectory_scores([det.score(r) for r in calib])
+    tau = M.conformal_threshold(calib_max, profile.alpha)
+    return Calibrated(det, tau, calib_max, fit_seconds, train, calib)
+
+
 def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> list[dict]:
     """Fit one detector with one seed, score calib and test, and return tidy result rows."""
     cls = get_detector(detector)
@@ -109,14 +144,9 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     reason = cls.unavailable_reason(**config)
     if reason is not None:
         return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"), "reason": reason}]
-    det = cls(seed=seed, **config)
-    train = sets.train if det.needs_failures else [r for r in sets.train if r.success]
-    start = time.perf_counter()
-    det.fit(train)
-    fit_seconds = time.perf_counter() - start
-    calib = [r for r in sets.calib if r.success]
-    calib_max = M.trajectory_scores([det.score(r) for r in calib])
-    tau = M.conformal_threshold(calib_max, profile.alpha)
+    fitted = fit_and_calibrate(detector, seed, sets, profile)
+    det, tau, fit_seconds = fitted.detector, fitted.threshold, fitted.fit_seconds
+    train, calib = fitted.train, fitted.calib
     test_scores = [det.score(r) for r in sets.test]
     # per-step latency of streaming, as a monitor in the control loop would run it
     probe = sets.test[0]
@@ -167,6 +197,32 @@ def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau)
                 **{f"scores_{i}": s for i, s in enumerate(scores)})
 
 
+def code_version(detector: str) -> str:
+    """Hash of the source that decides a detector's result rows: the modules of its class and
+    bases, this protocol and the metrics. Part of every evaluation's cache key, so editing a
+    detector re-evaluates it instead of reusing rows under the new commit's name."""
+    modules = {sys.modules[c.__module__] for c in get_detector(detector).__mro__
+               if c.__module__ in sys.modules and c.__module__.split(".")[0] not in sys.stdlib_module_names}
+    modules |= {sys.modules[__name__], M}  # a plug-in detector's own package counts too
+    files = sorted({inspect.getsourcefile(m) for m in modules} - {None})
+    return cache.config_hash([Path(f).read_text() for f in files])
+
+
+def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
+                    force: bool = False, log=print) -> list[dict]:
+    """`evaluate`, cached by rollout files, detector config, alpha and code version."""
+    key = cache.artifact_path("detections", f"{task}-{modality}-{detector}-s{seed}", sets.files,
+                              profile.detector_config.get(detector, {}), profile.alpha, code_version(detector),
+                              suffix=".json")
+    if key.exists() and not force:
+        return json.loads(key.read_text())
+    log(f"{task}/{modality}: {detector} seed {seed}")
+    rows = evaluate(detector, seed, sets, profile, task, modality)
+    with atomic_path(key) as tmp:
+        tmp.write_text(json.dumps(rows))
+    return rows
+
+
 def run_detection(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
                   workers: int | None = None, log=print, force: bool = False) -> Path:
     """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV."""
@@ -180,15 +236,7 @@ def run_detection(task: str, modality: str, detectors: list[str], profile: Profi
     prov = provenance()
     for detector in detectors:
         for seed in seeds:
-            key = cache.artifact_path("detections", f"{task}-{modality}-{detector}-s{seed}", sets.files,
-                                      profile.detector_config.get(detector, {}), profile.alpha, suffix=".json")
-            if key.exists() and not force:
-                rows = json.loads(key.read_text())
-            else:
-                log(f"{task}/{modality}: {detector} seed {seed}")
-                rows = evaluate(detector, seed, sets, profile, task, modality)
-                with atomic_path(key) as tmp:
-                    tmp.write_text(json.dumps(rows))
+            rows = cached_evaluate(detector, seed, sets, profile, task, modality, force=force, log=log)
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
     return out
 
