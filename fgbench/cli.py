@@ -278,13 +278,15 @@ def run(
 def restart(
     task: str = typer.Option(..., "--task", "-t", help="Task."),
     modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
-    detector: Optional[List[str]] = typer.Option(None, "--detector", "-d", help="Monitoring detector(s) (default: failguard)."),
+    detector: Optional[List[str]] = typer.Option(None, "--detector", "-d",
+                                                 help="Monitoring detector(s) (default: failguard)."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     episodes: Optional[int] = typer.Option(None, help="Seeded episodes (default: 2 x the profile's test_rollouts)."),
     setting: Optional[List[str]] = typer.Option(None, "--setting", help="paper (disturbance only before the first "
                                                 "restart; default) and/or strict (drawn anew every attempt)."),
-    p_disturb: float = typer.Option(0.3, "--p-disturb", help="Probability of a disturbance per episode (attempt in strict)."),
+    p_disturb: float = typer.Option(0.3, "--p-disturb",
+                                    help="Probability of a disturbance per episode (per attempt in strict)."),
     max_restarts: int = typer.Option(2, help="Restarts allowed per episode."),
     alpha: Optional[float] = typer.Option(None, help="Conformal level of tau (default: the profile's)."),
     workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
@@ -307,7 +309,8 @@ def restart(
 def timing(
     task: str = typer.Option(..., "--task", "-t", help="Task."),
     modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
-    detector: Optional[List[str]] = typer.Option(None, "--detector", "-d", help="Detector(s) (default: the profile's)."),
+    detector: Optional[List[str]] = typer.Option(None, "--detector", "-d",
+                                                 help="Detector(s) (default: the profile's)."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     shift: str = typer.Option("displace_object", help="The task's disturbance injected as the OoD shift."),

@@ -6,7 +6,7 @@ runner = CliRunner()
 
 
 def test_help_on_every_command():
-    for args in ([], ["list"], ["env-check"], ["demos"], ["train-policy"], ["collect"], ["run"], ["leaderboard"],
+    for args in ([], ["list"], ["env-check"], ["demos"], ["train-policy"], ["collect"], ["run"], ["restart"], ["timing"], ["ablate"], ["cache"], ["leaderboard"],
                  ["report"], ["list", "tasks"], ["list", "detectors"], ["list", "profiles"]):
         result = runner.invoke(app, [*args, "--help"])
         assert result.exit_code == 0, (args, result.output)

@@ -126,4 +126,5 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     result = CliRunner().invoke(app, ["leaderboard", "--profile", "smoke", "--out", str(board)])
     assert result.exit_code == 0, result.output
     text = board.read_text()
-    assert "### lift / low_dim" in text and "insufficient" in text and "fgbench run --task lift" in text
+    assert "### lift / low_dim" in text and "insufficient" in text
+    assert df.git_commit.iloc[0] in text  # provenance of every row is shown

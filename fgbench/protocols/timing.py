@@ -1,0 +1,290 @@
+"""The timing protocol (the paper's Sec. 5.2.4 and Figure 3): how fast a detector reacts to an OoD
+shift injected at a known step, and whether its score comes back down after a transient slip.
+
+    shift   the task's `displace_object` disturbance (configurable): an object jumps at a fixed step
+            (the onset). Detection delay of a rollout = first step t >= onset with score > tau, minus
+            the onset (0 = the step of the jump); undetected rollouts have no delay (NaN) and count
+            against `detected_fraction`. Alarms before the onset are reported apart
+            (`pre_onset_alarm_fraction`): they are false alarms, not fast detections.
+    slip    the task's `action_noise` disturbance (configurable): noise on the executed action during
+            [start, start + duration), which the policy often recovers from. For the rollouts that
+            still succeed ("recovered"), settle delay = steps after the noise ends until the score is
+            <= tau for the rest of the rollout (0 if it never exceeds tau after the noise ends);
+            `returns_below_tau_within_n` = the fraction of recovered rollouts with settle delay <= N
+            (`recover_within` column). A monitor that stays above tau after a recovered slip would
+            stop a run that was going to succeed.
+
+tau is the detection protocol's (`detection.fit_and_calibrate`, shared through the restart
+protocol's cached fitted detectors). The rollouts are the detection protocol's test rollouts of
+those conditions (same collection config, so the cache is shared), scored offline with
+`detector.score(rollout)`, which equals streaming by the Detector contract.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from fgbench import cache, metrics as M
+from fgbench.errors import FgbenchError
+from fgbench.hdf5io import atomic_path
+from fgbench.profile import Profile
+from fgbench.taskspec import IN_DOMAIN, get_task
+
+RESULT_KEY = ["task", "modality", "detector", "seed", "case", "pool", "metric"]
+RECOVER_WITHIN = 20  # steps after a slip ends within which the score should settle below tau
+SHIFT, SLIP = "displace_object", "action_noise"
+
+
+# -- per-rollout measures -------------------------------------------------------------------------
+def first_alarm(scores: np.ndarray, tau: float, start: int = 0) -> int | None:
+    """First step t >= start with scores[t] > tau, or None."""
+    hits = np.flatnonzero(np.asarray(scores, dtype=float)[start:] > tau)
+    return int(hits[0]) + start if len(hits) else None
+
+
+def detection_delays(step_scores: Sequence[np.ndarray], onsets, tau: float) -> np.ndarray:
+    """Per rollout: first alarm at or after its onset, minus the onset, in steps (NaN: no alarm)."""
+    onsets = np.broadcast_to(np.asarray(onsets, dtype=int), (len(step_scores),))
+    out = np.full(len(step_scores), np.nan)
+    for i, (s, onset) in enumerate(zip(step_scores, onsets)):
+        t = first_alarm(s, tau, int(onset))
+        if t is not None:
+            out[i] = t - onset
+    return out
+
+
+def pre_onset_alarms(step_scores: Sequence[np.ndarray], onsets, tau: float) -> np.ndarray:
+    onsets = np.broadcast_to(np.asarray(onsets, dtype=int), (len(step_scores),))
+    return np.array([bool(np.any(np.asarray(s[:o], dtype=float) > tau)) for s, o in zip(step_scores, onsets)])
+
+
+def settle_delays(step_scores: Sequence[np.ndarray], ends, tau: float) -> np.ndarray:
+    """Per rollout: steps after `end` until the score stays <= tau to the end of the rollout
+    (0 if it never exceeds tau from `end` on; NaN if the rollout is no longer than `end`)."""
+    ends = np.broadcast_to(np.asarray(ends, dtype=int), (len(step_scores),))
+    out = np.full(len(step_scores), np.nan)
+    for i, (s, end) in enumerate(zip(step_scores, ends)):
+        s = np.asarray(s, dtype=float)
+        if len(s) <= end:
+            continue
+        above = np.flatnonzero(s[end:] > tau)
+        out[i] = 0.0 if not len(above) else float(above[-1] + 1)
+    return out
+
+
+def recovery_fraction(step_scores: Sequence[np.ndarray], ends, tau: float, within: int = RECOVER_WITHIN) -> M.Value:
+    """Fraction of rollouts whose score is back below tau (and stays there) within `within` steps of `end`."""
+    d = settle_delays(step_scores, ends, tau)
+    d = d[np.isfinite(d)]
+    if not len(d):
+        return M.Value(float("nan"), "no rollouts longer than the disturbance")
+    return M.Value(float(np.mean(d <= within)))
+
+
+def delay_summary(delays: np.ndarray) -> dict[str, M.Value]:
+    n = len(delays)
+    hit = delays[np.isfinite(delays)]
+    none = "no rollouts" if not n else "no alarm at or after the onset in any rollout"
+    q = (lambda p: M.Value(float(np.quantile(hit, p)))) if len(hit) else (lambda p: M.Value(float("nan"), none))
+    return {
+        "rollouts": M.Value(float(n)),
+        "detected_fraction": M.Value(len(hit) / n) if n else M.Value(float("nan"), none),
+        "median_delay_steps": q(0.5),
+        "delay_q25_steps": q(0.25),
+        "delay_q75_steps": q(0.75),
+        "mean_delay_steps": M.Value(float(hit.mean())) if len(hit) else M.Value(float("nan"), none),
+    }
+
+
+def band(step_scores: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
+    """Per step over rollouts: mean, median, 25th and 75th percentile (unequal lengths NaN-padded)."""
+    T = max(len(s) for s in step_scores)
+    x = np.full((len(step_scores), T), np.nan)
+    for i, s in enumerate(step_scores):
+        x[i, : len(s)] = s
+    q25, q50, q75 = np.nanquantile(x, [0.25, 0.5, 0.75], axis=0)
+    return {"mean": np.nanmean(x, 0), "median": q50, "q25": q25, "q75": q75}
+
+
+def case_rows(case: str, scores: list[np.ndarray], success: np.ndarray, onsets: np.ndarray, tau: float,
+              end: np.ndarray | None, within: int, tau_reason: str = "") -> list[dict]:
+    """Tidy metric rows ({pool, metric, value, reason}) of one case of one detector/seed."""
+    success = np.asarray(success, dtype=bool)
+    delays = detection_delays(scores, onsets, tau)
+    pre = pre_onset_alarms(scores, onsets, tau)
+    pools = {"all": np.ones(len(scores), bool), "failed": ~success,
+             ("recovered" if case == "slip" else "succeeded"): success}
+    rows = [{"pool": "all", "metric": "onset_step", "value": float(np.median(onsets)) if len(onsets) else math.nan,
+             "reason": ""}]
+    for pool, mask in pools.items():
+        vals = delay_summary(delays[mask])
+        vals["pre_onset_alarm_fraction"] = M.Value(float(pre[mask].mean())) if mask.any() else \
+            M.Value(float("nan"), "no rollouts")
+        if end is not None:
+            sel = [s for s, m in zip(scores, mask) if m]
+            vals["returns_below_tau_within_n"] = recovery_fraction(sel, end[mask], tau, within) if sel else \
+                M.Value(float("nan"), "no rollouts")
+            settle = settle_delays(sel, end[mask], tau) if sel else np.array([])
+            settle = settle[np.isfinite(settle)]
+            vals["median_settle_delay_steps"] = M.Value(float(np.median(settle))) if len(settle) else \
+                M.Value(float("nan"), "no rollouts")
+        rows += [{"pool": pool, "metric": k, "value": v.value, "reason": v.reason} for k, v in vals.items()]
+    if not math.isfinite(tau):  # nothing can alarm: every threshold-based number is undefined, not 0 or 1
+        why = f"tau is {tau}" + (f" ({tau_reason})" if tau_reason else "")
+        for r in rows:
+            if r["metric"] not in ("rollouts", "onset_step"):
+                r["value"], r["reason"] = math.nan, why
+    return rows
+
+
+# -- the figure -----------------------------------------------------------------------------------
+def plot_timing(panels: dict[str, dict[str, dict]], path: Path, title: str = "") -> Path:
+    """panels: detector -> case -> {scores, success, onset, end (or None), tau, label}. One row per
+    detector, one column per case: mean score and inter-quartile band per outcome, tau, onset (Figure 3)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    detectors = list(panels)
+    cases = list(dict.fromkeys(c for d in panels.values() for c in d))
+    fig, axes = plt.subplots(len(detectors), len(cases), figsize=(4.6 * len(cases), 2.4 * len(detectors) + 0.6),
+                             squeeze=False)
+    for i, det in enumerate(detectors):
+        for j, case in enumerate(cases):
+            ax = axes[i][j]
+            p = panels[det].get(case)
+            if p is None:
+                ax.set_axis_off()
+                continue
+            success = np.asarray(p["success"], dtype=bool)
+            for mask, colour, name in ((~success, "tab:red", "failed"), (success, "tab:green", "succeeded")):
+                sel = [s for s, m in zip(p["scores"], mask) if m]
+                if not sel:
+                    continue
+                b = band(sel)
+                t = np.arange(len(b["mean"]))
+                ax.plot(t, b["median"], color=colour, lw=1.4, label=f"{name} (n={len(sel)}): median, IQR")
+                ax.fill_between(t, b["q25"], b["q75"], color=colour, alpha=0.2, lw=0)
+                ax.plot(t, b["mean"], color=colour, lw=0.7, ls=":", label="mean")
+            tau = p["tau"]
+            if math.isfinite(tau):
+                ax.axhline(tau, color="k", ls="--", lw=1, label=f"tau = {tau:.3g}")
+            ax.axvline(p["onset"], color="tab:orange", lw=1.2, label="onset")
+            if p.get("end") is not None:
+                ax.axvline(p["end"], color="tab:orange", ls=":", lw=1.2, label="disturbance ends")
+            allv = np.concatenate([np.asarray(s, float) for s in p["scores"]]) if p["scores"] else np.array([1.0])
+            if math.isfinite(tau) and tau > 0 and np.all(allv > 0) and allv.max() / tau > 50:
+                ax.set_yscale("log")
+            ax.set_title(f"{det}: {p.get('label', case)}", fontsize=8)
+            if i == len(detectors) - 1:
+                ax.set_xlabel("control step")
+            if j == 0:
+                ax.set_ylabel("failure score")
+            ax.legend(fontsize=6, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+# -- the protocol ---------------------------------------------------------------------------------
+def run_timing(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
+               shift: str = SHIFT, slip: str | None = SLIP, n: int | None = None, within: int = RECOVER_WITHIN,
+               workers: int | None = None, log=print) -> Path:
+    """Score shifted and slipped rollouts with every detector x seed; upsert results/<profile>/timing.csv
+    and draw results/<profile>/figures/timing_<task>_<modality>.png (first seed)."""
+    from fgbench.detector import get_detector
+    from fgbench.protocols.detection import SEED_BASE, collect_sets
+    from fgbench.protocols.restart import calibrated_detector
+    from fgbench.provenance import provenance
+    from fgbench.results import results_dir, upsert_rows
+    from fgbench.rollout import CollectConfig, collect, load_rollouts
+
+    spec = get_task(task)
+    spec.modality(modality)
+    cases = {"shift": spec.disturbance(shift)}
+    if slip:
+        d = spec.disturbance(slip)
+        if d.kind != "action_noise":
+            raise FgbenchError(f"the slip case needs an action_noise disturbance; {slip!r} is {d.kind!r}")
+        cases["slip"] = d
+    for det in detectors:
+        get_detector(det)
+    seeds = list(range(profile.detector_seeds)) if seeds is None else list(seeds)
+    sets = collect_sets(task, modality, profile, workers=workers, include_test=False)
+    frames = profile.record_frames or modality == "image"
+    # the detection protocol's test rollouts of these conditions (the same config: a shared cache)
+    common = dict(fixed_length=True, horizon=profile.horizon.get(task), record_frames=frames)
+    n = profile.test_rollouts if n is None else int(n)
+    rollouts, files = {}, {}
+    for case, d in cases.items():
+        config = CollectConfig(task, modality, IN_DOMAIN, n=n, seed=SEED_BASE["test"], disturbance=d.name, **common)
+        path = collect(sets.policy_path, config, workers=workers)
+        files[case] = cache.file_hash(path)
+        rollouts[case] = load_rollouts(path, with_frames=frames)
+    out = results_dir() / profile.name / "timing.csv"
+    prov = provenance()
+    panels: dict[str, dict] = {}
+    for detector in detectors:
+        cls = get_detector(detector)
+        config = profile.detector_config.get(detector, {})
+        for seed in seeds:
+            base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector, "seed": seed,
+                    "alpha": profile.alpha, "recover_within": within,
+                    "detector_config": json.dumps(config, sort_keys=True),
+                    "rollout_files": json.dumps({**{k: v for k, v in sets.files.items()
+                                                   if k in ("train", "calib", "policy")}, **files}, sort_keys=True)}
+            reason = cls.unavailable_reason(**config)
+            if reason is not None:
+                log(f"{detector}: not run ({reason})")
+                upsert_rows(out, [{**base, "case": c, "disturbance": d.name, "pool": "all", "metric": "not_run",
+                                   "value": float("nan"), "reason": reason, **prov} for c, d in cases.items()],
+                            key=RESULT_KEY)
+                break
+            log(f"{task}/{modality}: timing {detector} seed {seed}")
+            _, det, tau = calibrated_detector(detector, seed, sets, profile, task, modality)
+            rows = []
+            for case, d in cases.items():
+                rs = rollouts[case]
+                scores = [det.score(r) for r in rs]
+                success = np.array([r.success for r in rs])
+                onsets = np.array([int(r.meta["disturbance_start"]) for r in rs])
+                end = onsets + d.duration if case == "slip" else None
+                cb = {**base, "case": case, "disturbance": d.name}
+                rows.append({**cb, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason})
+                rows += [{**cb, **r}
+                         for r in case_rows(case, scores, success, onsets, tau.value, end, within, tau.reason)]
+                if seed == seeds[0]:
+                    panels.setdefault(detector, {})[case] = {
+                        "scores": scores, "success": success, "onset": int(np.median(onsets)),
+                        "end": None if end is None else int(np.median(end)), "tau": tau.value,
+                        "label": f"{case} ({d.name} at step {d.start})"}
+            upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
+    if panels:
+        figure = results_dir() / profile.name / "figures" / f"timing_{task}_{modality}.png"
+        plot_timing(panels, figure, title=f"{task}/{modality}: score around an injected OoD shift and a transient "
+                                          f"slip (median with inter-quartile band, mean dotted; seed {seeds[0]})")
+        log(f"figure: {figure}")
+    return out
+
+
+def summary(path: Path, task: str, modality: str):
+    """Headline table for the CLI: per detector and case, mean over seeds of the 'all' pool."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    metrics = ["detected_fraction", "median_delay_steps", "pre_onset_alarm_fraction", "returns_below_tau_within_n"]
+    df = df[(df.task == task) & (df.modality == modality) & df.metric.isin(metrics)]
+    df = df[((df.case == "shift") & (df["pool"] == "failed")) | ((df.case == "slip") & (df["pool"] == "recovered"))]
+    table = df.groupby(["detector", "case", "pool", "metric"])["value"].mean().unstack("metric")
+    return table[[m for m in metrics if m in table.columns]]
