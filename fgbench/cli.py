@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 from typing import List, Optional
 
@@ -266,12 +267,33 @@ def run(
         for t in task or prof.tasks(mod):
             cells.append((t, mod))
     detectors = detector or list(prof.detectors)
+    seed_list = None if seeds is None else list(range(seeds))
+    log = lambda m: console.print(m, highlight=False)  # noqa: E731
+    start = time.perf_counter()
     for t, mod in cells:
-        path = _guard(run_detection, t, mod, detectors, prof, seeds=None if seeds is None else list(range(seeds)),
-                      workers=workers, force=force, log=lambda m: console.print(m, highlight=False))
+        path = _guard(run_detection, t, mod, detectors, prof, seeds=seed_list, workers=workers, force=force, log=log)
         table = summary(path, t, mod)
         console.print(f"[bold]{t} / {mod}[/] (pooled test set; mean, std over seeds)  -> {path}")
         console.print(table.round(3).to_string(), highlight=False)
+    if all_:  # the rest of the profile's grid, then the leaderboard
+        from fgbench import leaderboard as lb
+        from fgbench.protocols.ablation import run_ablation
+        from fgbench.protocols.restart import run_restart
+        from fgbench.protocols.timing import run_timing
+        from fgbench.results import results_dir
+
+        for t, mod in prof.cells(prof.timing_cells):
+            log(f"timing {t}/{mod} -> {_guard(run_timing, t, mod, detectors, prof, seeds=seed_list, workers=workers, log=log)}")
+        for t, mod in prof.cells(prof.restart_cells):
+            path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof, seeds=seed_list, workers=workers,
+                          force=force, log=log)
+            log(f"restart {t}/{mod} -> {path}")
+        for t, mod in prof.cells(prof.ablation_cells):
+            path = _guard(run_ablation, t, mod, prof, seeds=list(range(prof.ablation_seeds)), workers=workers,
+                          force=force, log=log)
+            log(f"ablation {t}/{mod} -> {path}")
+        board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
+        log(f"leaderboard -> {board}  ({time.perf_counter() - start:.0f} s in all)")
 
 
 @app.command("restart")
@@ -413,13 +435,14 @@ def cache_gc(
 @app.command("leaderboard")
 def leaderboard(
     profile: str = typer.Option("default", "--profile", "-p", help="Whose results: results/<profile>/."),
-    out: Path = typer.Option(Path("leaderboard.md"), "--out", "-o", help="Markdown file to write."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Markdown file to write (default: leaderboard.md "
+                                       "for the default profile, results/<profile>/leaderboard.md for others)."),
 ) -> None:
     """Regenerate leaderboard.md from the tables under results/ (FGBENCH_RESULTS) alone."""
     from fgbench import leaderboard as lb
     from fgbench.results import results_dir
 
-    path = _guard(lb.write, results_dir(), profile, out)
+    path = _guard(lb.write, results_dir(), profile, out or lb.default_output(profile))
     console.print(f"wrote {path}", highlight=False)
 
 

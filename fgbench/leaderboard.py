@@ -211,15 +211,52 @@ def _ablation_section(df: pd.DataFrame, ref: dict) -> list[str]:
     return out
 
 
-def _generic_section(title: str, df: pd.DataFrame, index: list[str], note: str) -> list[str]:
-    """Mean over seeds of every metric, one row per index combination (restart, timing)."""
-    if "metric" not in df or "value" not in df:
-        return [f"## {title}", "", f"(unrecognised table layout: columns {list(df.columns)})", ""]
-    index = [c for c in index if c in df.columns]
-    pivot = df.pivot_table(index=index, columns="metric", values="value", aggfunc="mean")
-    rows = [[*(k if isinstance(k, tuple) else (k,)), *(_fmt(v, digits=3) for v in vals)]
-            for k, vals in zip(pivot.index, pivot.values)]
-    return [f"## {title}", "", note, "", *_table(index + list(pivot.columns), rows), ""]
+def _metric_table(df: pd.DataFrame, index: list[str], metrics: dict[str, str]) -> list[str]:
+    """One row per index combination, one column per metric (label: metric name), mean over seeds."""
+    if df.empty:
+        return ["(no rows)", ""]
+    pivot = df[df.metric.isin(list(metrics))].pivot_table(index=index, columns="metric", values="value", aggfunc="mean")
+    rows = []
+    for key, row in pivot.iterrows():
+        key = key if isinstance(key, tuple) else (key,)
+        rows.append([*key, *(_fmt(row.get(m, math.nan), digits=3) for m in metrics)])
+    return _table(index + list(metrics.values()), rows) + [""]
+
+
+RESTART_METRICS = {"success_rate_no_monitor": "success, no monitor", "success_rate_with_monitor": "with monitor",
+                   "improvement": "improvement", "mean_attempts": "mean attempts", "stop_rate": "stop rate",
+                   "false_stop_rate": "false stops / stops", "wall_seconds": "wall s"}
+
+
+def _restart_section(df: pd.DataFrame, ref: dict, profile: str) -> list[str]:
+    out = ["## Restart (the paper's Table 2)", "",
+           "An alarm (score > τ) stops the attempt, the scene is reset and the policy starts again, at most twice. "
+           "A false stop is a stopped attempt whose unstopped replay (same seed) succeeds. `paper`: a disturbance "
+           "does not recur after a reset (the headline); `strict`: every attempt draws its own. Mean over detector "
+           f"seeds; every row in `results/{profile}/restart.csv`, figures in `results/{profile}/figures/`.", ""]
+    out += _metric_table(df[df.pool == "all"], ["task", "modality", "detector", "setting"], RESTART_METRICS)
+    paper = ref.get("restart", {})
+    rows = [[t, m, f"{v['original']:.3f}", f"{v['with_restart']:.3f}"] for m, tasks in paper.items()
+            for t, v in tasks.items()]
+    out += ["The paper's Table 2 (FailGuard, image policies):", "",
+            *_table(["task", "modality", "success, no monitor", "with monitor"], rows), ""]
+    return out
+
+
+def _timing_section(df: pd.DataFrame, profile: str) -> list[str]:
+    out = ["## Timing (the paper's Figure 3)", "",
+           "`shift`: an object displaced at a fixed step; delay = first alarm at or after it, over the rollouts "
+           "that then fail. `slip`: brief action noise; the share of rollouts that still succeed whose score "
+           f"returns below τ. Mean over detector seeds; figures in `results/{profile}/figures/`.", ""]
+    shift = df[(df.case == "shift") & (df.pool == "failed")]
+    out += _metric_table(shift, ["task", "modality", "detector"],
+                         {"rollouts": "failed rollouts", "detected_fraction": "detected", "median_delay_steps":
+                          "median delay (steps)", "pre_onset_alarm_fraction": "alarm before onset"})
+    slip = df[(df.case == "slip") & (df.pool == "recovered")]
+    if not slip.empty:
+        out += _metric_table(slip, ["task", "modality", "detector"],
+                             {"rollouts": "recovered rollouts", "returns_below_tau_within_n": "score back below τ"})
+    return out
 
 
 def _policies_section(results: Path) -> list[str]:
@@ -279,16 +316,19 @@ def build(results: Path, profile: str) -> str:
     if "ablation" in frames:
         lines += _ablation_section(frames["ablation"], ref)
     if "restart" in frames:
-        lines += _generic_section("Restart (the paper's Table 2)", frames["restart"],
-                                  ["task", "modality", "detector", "setting"],
-                                  "Mean over detector seeds. See `results/%s/restart.csv` for every row." % profile)
+        lines += _restart_section(frames["restart"], ref, profile)
     if "timing" in frames:
-        lines += _generic_section("Timing (the paper's Figure 3)", frames["timing"],
-                                  ["task", "modality", "detector", "case"],
-                                  "Mean over detector seeds. Figures under `results/%s/figures/`." % profile)
+        lines += _timing_section(frames["timing"], profile)
     lines += _policies_section(results)
     lines += _provenance(frames)
     return "\n".join(lines).rstrip() + "\n"
+
+
+def default_output(profile: str) -> Path:
+    """leaderboard.md at the top of the checkout for the default profile; beside the results otherwise."""
+    from fgbench.results import results_dir
+
+    return Path("leaderboard.md") if profile == "default" else results_dir() / profile / "leaderboard.md"
 
 
 def write(results: Path, profile: str, out: Path) -> Path:

@@ -27,10 +27,27 @@ class Profile:
     horizon: dict = field(default_factory=dict)  # task -> fixed rollout length, if not the task's
     detector_config: dict = field(default_factory=dict)  # detector -> constructor overrides
     policy_config: dict = field(default_factory=dict)  # modality -> PolicyConfig overrides
+    # the other protocols `run --all` runs, each on "task/modality" cells
+    ablation_cells: tuple[str, ...] = ()  # FailGuard's Table-4 ablations
+    ablation_seeds: int = 1
+    restart_cells: tuple[str, ...] = ()
+    restart_detectors: tuple[str, ...] = ("failguard",)
+    timing_cells: tuple[str, ...] = ()  # every profile detector, scored after an injected shift and a slip
     source: str = ""
 
     def tasks(self, modality: str) -> tuple[str, ...]:
         return self.low_dim_tasks if modality == "low_dim" else self.image_tasks
+
+    @staticmethod
+    def cells(entries: tuple[str, ...]) -> list[tuple[str, str]]:
+        """"task/modality" strings -> (task, modality) pairs."""
+        out = []
+        for entry in entries:
+            task, sep, modality = entry.partition("/")
+            if not sep or not task or modality not in ("low_dim", "image"):
+                raise SpecError(f"profile cell {entry!r} must read 'task/low_dim' or 'task/image'")
+            out.append((task, modality))
+        return out
 
     @classmethod
     def parse(cls, table: dict, source: str) -> "Profile":
@@ -43,7 +60,10 @@ class Profile:
                 raise SpecError(f"{source}: missing required key {key!r}")
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
         values.setdefault("description", "")
-        return cls(**values, source=source)
+        profile = cls(**values, source=source)
+        for entries in (profile.ablation_cells, profile.restart_cells, profile.timing_cells):
+            cls.cells(entries)  # a malformed cell fails when the profile loads, not an hour into a run
+        return profile
 
     def with_overrides(self, **overrides) -> "Profile":
         from dataclasses import replace

@@ -5,6 +5,15 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+@pytest.fixture(autouse=True)
+def _isolated_outputs(tmp_path_factory, monkeypatch):
+    """Tests never write into the developer's .fgbench_cache/ or results/: one cache and one results
+    directory for the whole session (tests that need a cold cache set their own)."""
+    root = tmp_path_factory.getbasetemp()
+    monkeypatch.setenv("FGBENCH_CACHE", str(root / "session-cache"))
+    monkeypatch.setenv("FGBENCH_RESULTS", str(root / "session-results"))
+
+
 @pytest.fixture
 def fresh_task_registry(monkeypatch):
     """A task registry reloaded from disk, so a test that adds task files leaves no trace."""

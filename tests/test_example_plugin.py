@@ -14,13 +14,14 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "fgbench-zscore"
 
 
 def test_example_package_registers_and_gets_scored_by_the_protocol(monkeypatch, synthetic_sets):
+    builtin = detector_module.DETECTORS
+    builtin.names()  # load the built-in detectors into the real registry before it is swapped out
     entry_points = tomllib.loads((EXAMPLE / "pyproject.toml").read_text())["project"]["entry-points"]
     (name, target), = entry_points["fgbench.detectors"].items()
     ep = metadata.EntryPoint(name=name, value=target, group="fgbench.detectors")
     monkeypatch.syspath_prepend(str(EXAMPLE))  # what `pip install -e examples/fgbench-zscore` achieves
     monkeypatch.setattr(registry_module.metadata, "entry_points",
                         lambda group=None: [ep] if group == "fgbench.detectors" else [])
-    builtin = detector_module.DETECTORS
     fresh = registry_module.Registry("detector", entry_point_group="fgbench.detectors",
                                      loader=lambda: [fresh.add(n, builtin.get(n)) for n in builtin.names()])
     monkeypatch.setattr(detector_module, "DETECTORS", fresh)

@@ -108,9 +108,12 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
                                 env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     df = pd.read_csv(tmp_path / "results" / "smoke" / "detection.csv")
-    assert set(df.detector) == {"failguard", "mahalanobis", "knn", "episode_length", "random"}
+    ran = {"failguard", "deep_svdd", "lstm_ed", "simplenet", "mahalanobis", "knn", "episode_length", "random"}
+    assert set(df.detector) == ran | {"anomalyclip"}
     pooled = df[(df.pool == "pooled") & (df.metric == "auroc")]
-    assert len(pooled) == 5
+    assert set(pooled.detector) == ran  # one row per detector that ran
+    not_run = df[df.metric == "not_run"]
+    assert list(not_run.detector) == ["anomalyclip"] and not_run.reason.str.contains("weights missing").all()
     assert {"git_commit", "torch", "robosuite", "rollout_files", "detector_config"} <= set(df.columns)
     assert df[df.metric == "insufficient"].empty and df.insufficient.dropna().astype(bool).any()  # smoke is tiny
     conds = {p.replace("_within", "") for p in df.pool if p.endswith("_within")}

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import pickle
 import sys
 import time
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ import numpy as np
 from fgbench import cache, metrics as M
 from fgbench.data import Rollout
 from fgbench.detector import Detector, get_detector
+from fgbench.errors import FgbenchError
 from fgbench.hdf5io import atomic_path
 from fgbench.pipeline import ensure_policy
 from fgbench.profile import Profile
@@ -115,8 +117,8 @@ class Calibrated:
     threshold: M.Value  # tau: alarm when a step's score > tau
     calib_scores: np.ndarray  # max score of each calibration success
     fit_seconds: float
-    train: list[Rollout]  # what it was fitted on
-    calib: list[Rollout]  # the calibration successes
+    training_rollouts: int  # how many rollouts it was fitted on
+    path: Path | None = None  # the cached pickle (calibrated_detector), for worker processes
 
 
 def fit_and_calibrate(detector: str, seed: int, sets: RolloutSets, profile: Profile) -> Calibrated:
@@ -132,10 +134,42 @@ def fit_and_calibrate(detector: str, seed: int, sets: RolloutSets, profile: Prof
     calib = [r for r in sets.calib if r.success]
     calib_max = M.trajectory_scores([det.score(r) for r in calib])
     tau = M.conformal_threshold(calib_max, profile.alpha)
-    return Calibrated(det, tau, calib_max, fit_seconds, train, calib)
+    return Calibrated(det, tau, calib_max, fit_seconds, len(train))
 
 
-def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> list[dict]:
+def calibrated_detector(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
+                        force: bool = False) -> Calibrated:
+    """`fit_and_calibrate`, cached as a pickle under the training/calibration rollouts, policy,
+    detector config, seed, alpha and code version: detection, restart, timing and ablation runs
+    of the same detector share one fit, and restart workers load it from `path`."""
+    config = profile.detector_config.get(detector, {})
+    reason = get_detector(detector).unavailable_reason(**config)
+    if reason is not None:
+        raise FgbenchError(f"detector {detector!r} cannot run here: {reason}")
+    inputs = {k: v for k, v in sets.files.items() if k in ("train", "calib", "policy")}
+    path = cache.artifact_path("detectors", f"{task}-{modality}-{detector}-s{seed}", inputs, config,
+                               profile.alpha, code_version(detector), suffix=".pkl")
+    if path.exists() and not force:
+        payload = load_detector_payload(path)
+    else:
+        fitted = fit_and_calibrate(detector, seed, sets, profile)
+        payload = {"detector": fitted.detector, "threshold": fitted.threshold.value, "reason": fitted.threshold.reason,
+                   "calib_scores": np.asarray(fitted.calib_scores), "fit_seconds": fitted.fit_seconds,
+                   "training_rollouts": fitted.training_rollouts}
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                pickle.dump(payload, f)
+    return Calibrated(payload["detector"], M.Value(payload["threshold"], payload["reason"]), payload["calib_scores"],
+                      payload["fit_seconds"], payload["training_rollouts"], path)
+
+
+def load_detector_payload(path: str | Path) -> dict:
+    with open(path, "rb") as f:  # our own cache artifact, written by calibrated_detector
+        return pickle.load(f)
+
+
+def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
+             force: bool = False) -> list[dict]:
     """Fit one detector with one seed, score calib and test, and return tidy result rows."""
     cls = get_detector(detector)
     config = profile.detector_config.get(detector, {})
@@ -144,9 +178,12 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     reason = cls.unavailable_reason(**config)
     if reason is not None:
         return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"), "reason": reason}]
-    fitted = fit_and_calibrate(detector, seed, sets, profile)
+    if cls.consumes == "images" and any(r.frames is None for r in sets.train[:1] + sets.test[:1]):
+        return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"),
+                 "reason": "reads camera frames, but these rollouts have none: set record_frames = true in the profile"}]
+    fitted = calibrated_detector(detector, seed, sets, profile, task, modality, force=force)
     det, tau, fit_seconds = fitted.detector, fitted.threshold, fitted.fit_seconds
-    train, calib = fitted.train, fitted.calib
+    calib = [r for r in sets.calib if r.success]
     test_scores = [det.score(r) for r in sets.test]
     # per-step latency of streaming, as a monitor in the control loop would run it
     probe = sets.test[0]
@@ -166,7 +203,7 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
         {**base, "pool": "all", "metric": "calibration_successes", "value": float(len(calib)), "reason": ""},
         {**base, "pool": "all", "metric": "step_latency_ms", "value": latency_ms, "reason": ""},
         {**base, "pool": "all", "metric": "fit_seconds", "value": fit_seconds, "reason": ""},
-        {**base, "pool": "all", "metric": "training_rollouts", "value": float(len(train)), "reason": ""},
+        {**base, "pool": "all", "metric": "training_rollouts", "value": float(fitted.training_rollouts), "reason": ""},
     ]
     for name, cut in cutoffs.items():
         rows.append({**base, "pool": "all", "metric": f"{name}_cutoff_step", "value": float(cut), "reason": ""})
@@ -217,7 +254,7 @@ def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profil
     if key.exists() and not force:
         return json.loads(key.read_text())
     log(f"{task}/{modality}: {detector} seed {seed}")
-    rows = evaluate(detector, seed, sets, profile, task, modality)
+    rows = evaluate(detector, seed, sets, profile, task, modality, force=force)
     with atomic_path(key) as tmp:
         tmp.write_text(json.dumps(rows))
     return rows

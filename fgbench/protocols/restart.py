@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import math
-import pickle
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -38,6 +37,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from fgbench import cache, metrics as M
+from fgbench.protocols.detection import calibrated_detector, load_detector_payload  # noqa: F401 (workers, tests)
 from fgbench.data import Frame
 from fgbench.errors import FgbenchError
 from fgbench.hdf5io import atomic_path
@@ -286,42 +286,6 @@ def summarise(episodes: list[dict]) -> dict[str, dict[str, M.Value]]:
     return out
 
 
-# -- the fitted detector, saved so workers (and the timing protocol) can load it -------------------
-def _calib_files(sets) -> dict:
-    return {k: v for k, v in sets.files.items() if k in ("train", "calib", "policy")}
-
-
-def calibrated_detector(detector: str, seed: int, sets, profile: Profile, task: str, modality: str,
-                        force: bool = False) -> tuple[Path, object, M.Value]:
-    """(path of the pickled fitted detector, the detector, tau): fitted by `fit_and_calibrate` and
-    cached under the training/calibration rollouts, policy, detector config, seed and alpha."""
-    from fgbench.detector import get_detector
-    from fgbench.protocols.detection import code_version, fit_and_calibrate
-
-    config = profile.detector_config.get(detector, {})
-    reason = get_detector(detector).unavailable_reason(**config)
-    if reason is not None:
-        raise FgbenchError(f"detector {detector!r} cannot run here: {reason}")
-    path = cache.artifact_path("detectors", f"{task}-{modality}-{detector}-s{seed}", _calib_files(sets), config,
-                               profile.alpha, code_version(detector), suffix=".pkl")
-    if path.exists() and not force:
-        payload = load_detector_payload(path)
-        return path, payload["detector"], M.Value(payload["threshold"], payload["reason"])
-    fitted = fit_and_calibrate(detector, seed, sets, profile)
-    payload = {"detector": fitted.detector, "threshold": fitted.threshold.value, "reason": fitted.threshold.reason,
-               "calib_scores": np.asarray(fitted.calib_scores), "fit_seconds": fitted.fit_seconds,
-               "training_rollouts": len(fitted.train), "calibration_successes": len(fitted.calib)}
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            pickle.dump(payload, f)
-    return path, fitted.detector, fitted.threshold
-
-
-def load_detector_payload(path: str | Path) -> dict:
-    with open(path, "rb") as f:  # our own cache artifact, written by calibrated_detector
-        return pickle.load(f)
-
-
 # -- the worker -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RestartJob:
@@ -473,7 +437,8 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
         config = profile.detector_config.get(detector, {})
         figure_record, headline = None, "paper" if "paper" in settings else settings[0]
         for seed in seeds:
-            det_path, _, tau = calibrated_detector(detector, seed, sets, profile, task, modality)
+            fitted = calibrated_detector(detector, seed, sets, profile, task, modality)
+            det_path, tau = fitted.path, fitted.threshold
             if not math.isfinite(tau.value):
                 log(f"warning: {detector} seed {seed}: tau = {tau.value} ({tau.reason}); the monitor never fires")
             keys = {s: cache.artifact_path(
@@ -502,7 +467,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
                         "horizon": horizon, "alpha": profile.alpha,
                         "episode_seeds": f"{episode_seeds[0]}-{episode_seeds[-1]}" if episode_seeds else "",
                         "detector_config": json.dumps(config, sort_keys=True),
-                        "rollout_files": json.dumps(_calib_files(sets)), "detail": str(keys[s])}
+                        "rollout_files": json.dumps({k: v for k, v in sets.files.items() if k in ("train", "calib", "policy")}), "detail": str(keys[s])}
                 rows += restart_rows(record["episodes"], base, tau, record["wall_seconds"],
                                      record.get("settings_run_together", ()))
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)

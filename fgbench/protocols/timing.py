@@ -205,7 +205,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
     and draw results/<profile>/figures/timing_<task>_<modality>.png (first seed)."""
     from fgbench.detector import get_detector
     from fgbench.protocols.detection import SEED_BASE, collect_sets
-    from fgbench.protocols.restart import calibrated_detector
+    from fgbench.protocols.detection import calibrated_detector
     from fgbench.provenance import provenance
     from fgbench.results import results_dir, upsert_rows
     from fgbench.rollout import CollectConfig, collect, load_rollouts
@@ -252,7 +252,8 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                             key=RESULT_KEY)
                 break
             log(f"{task}/{modality}: timing {detector} seed {seed}")
-            _, det, tau = calibrated_detector(detector, seed, sets, profile, task, modality)
+            fitted = calibrated_detector(detector, seed, sets, profile, task, modality)
+            det, tau = fitted.detector, fitted.threshold
             rows = []
             for case, d in cases.items():
                 rs = rollouts[case]
