@@ -285,8 +285,8 @@ def run(
         for t, mod in prof.cells(prof.timing_cells):
             log(f"timing {t}/{mod} -> {_guard(run_timing, t, mod, detectors, prof, seeds=seed_list, workers=workers, log=log)}")
         for t, mod in prof.cells(prof.restart_cells):
-            path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof, seeds=seed_list, workers=workers,
-                          force=force, log=log)
+            path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof,
+                          seeds=seed_list or list(range(prof.restart_seeds)), workers=workers, force=force, log=log)
             log(f"restart {t}/{mod} -> {path}")
         for t, mod in prof.cells(prof.ablation_cells):
             path = _guard(run_ablation, t, mod, prof, seeds=list(range(prof.ablation_seeds)), workers=workers,

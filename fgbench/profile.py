@@ -32,6 +32,7 @@ class Profile:
     ablation_seeds: int = 1
     restart_cells: tuple[str, ...] = ()
     restart_detectors: tuple[str, ...] = ("failguard",)
+    restart_seeds: int = 1  # detector seeds of the restart runs (each runs its own episodes)
     timing_cells: tuple[str, ...] = ()  # every profile detector, scored after an injected shift and a slip
     source: str = ""
 
