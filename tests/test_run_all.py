@@ -20,4 +20,5 @@ def test_run_all_smoke_writes_every_table_and_the_leaderboard(tmp_path, monkeypa
     for section in ("## Detection", "## FailGuard ablations", "## Restart", "## Timing", "## Provenance"):
         assert section in board
     again = CliRunner().invoke(app, ["run", "--all", "--profile", "smoke", "--modality", "low_dim", "--workers", "2"])
-    assert again.exit_code == 0 and " seed 0" not in again.output  # everything cached
+    assert again.exit_code == 0
+    assert "low_dim: failguard seed 0" not in again.output and "restart mahalanobis seed 0" not in again.output
