@@ -21,4 +21,4 @@ def test_run_all_smoke_writes_every_table_and_the_leaderboard(tmp_path, monkeypa
         assert section in board
     again = CliRunner().invoke(app, ["run", "--all", "--profile", "smoke", "--modality", "low_dim", "--workers", "2"])
     assert again.exit_code == 0
-    assert "low_dim: failguard seed 0" not in again.output and "restart mahalanobis seed 0" not in again.output
+    assert "low_dim: failguard seed 0" not in again.output and "low_dim: restart mahalanobis seed 0" not in again.output
