@@ -85,7 +85,7 @@ class _Cell:
         return {k: str(g.reason.iloc[0]) for k, g in rows.groupby(self.by)}
 
     def keys(self) -> list[str]:
-        return list(dict.fromkeys(self.df[self.df.metric != "not_run"][self.by]))
+        return list(dict.fromkeys(self.df[~self.df.metric.isin(["not_run", "condition_skipped"])][self.by]))
 
 
 def _best(cell: _Cell, keys: list[str], pool: str, metric: str) -> str | None:
@@ -159,6 +159,10 @@ def _detection_cell(task: str, modality: str, cell: _Cell, paper: dict) -> list[
         rows.append(row)
     out += _table(header, rows) + [""]
     out += _condition_table(cell, keys)
+    skipped = cell.df[cell.df.metric == "condition_skipped"].drop_duplicates("pool")
+    if not skipped.empty:
+        out += ["Conditions without test rollouts here:", ""]
+        out += [f"- `{r.pool.removesuffix('_within')}`: {r.reason}" for r in skipped.itertuples()] + [""]
     not_run = cell.not_run()
     if not_run:
         out += ["Not run:", ""] + [f"- `{k}`: {why}" for k, why in not_run.items()] + [""]

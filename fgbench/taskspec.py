@@ -107,6 +107,12 @@ class VariantSpec:
     def is_ood(self) -> bool:
         return self.name != IN_DOMAIN
 
+    @property
+    def appearance_only(self) -> bool:
+        """Changes only how things look (materials, textures): a low-dim policy's observations, and
+        so its rollouts, are bit-identical to in-domain ones with the same seeds."""
+        return bool(self.materials) and not (self.placements or self.env_name or self.env_kwargs)
+
     @classmethod
     def parse(cls, where: str, name: str, table: dict) -> "VariantSpec":
         allowed = {"description", "table5", "env_name", "env_kwargs", "placements", "materials", "notes", "compose"}

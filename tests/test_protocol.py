@@ -118,6 +118,9 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     assert df[df.metric == "insufficient"].empty and df.insufficient.dropna().astype(bool).any()  # smoke is tiny
     conds = {p.replace("_within", "") for p in df.pool if p.endswith("_within")}
     assert {"in_domain", "ood_far_position", "in_domain+action_noise", "in_domain+displace_object"} <= conds
+    skipped = df[df.metric == "condition_skipped"]  # appearance-only variants: copies of in_domain for low_dim
+    assert {"ood_material_within", "ood_texture_within"} == set(skipped.pool) and "ood_texture_within" not in set(
+        df[df.metric == "auroc"].pool)
     # every undefined metric says why
     undefined = df[df.value.isna() & (df.metric != "not_run")]
     assert undefined.reason.notna().all() and (undefined.reason.astype(str).str.len() > 0).all()

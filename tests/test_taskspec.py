@@ -144,3 +144,12 @@ def test_missing_and_invalid_task_files(tmp_path):
     bad.write_text("name = [")
     with pytest.raises(SpecError, match="not valid TOML"):
         load_task_file(bad)
+
+
+def test_appearance_only_variants_are_marked():
+    """Low-dim rollouts of these are copies of in-domain ones, so the detection protocol skips them."""
+    lift = get_task("lift")
+    assert lift.variant("ood_material").appearance_only and lift.variant("ood_texture").appearance_only
+    assert not any(lift.variant(v).appearance_only for v in ("in_domain", "ood_position", "ood_all"))
+    assert get_task("transport").variant("ood_texture").appearance_only
+    assert not get_task("can").variant("ood_object").appearance_only

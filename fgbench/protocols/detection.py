@@ -19,7 +19,7 @@ import json
 import pickle
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +50,7 @@ class RolloutSets:
     test: list[Rollout]
     files: dict[str, str]  # split/condition -> file hash
     policy_path: str = ""  # the policy checkpoint the rollouts came from
+    skipped: dict[str, str] = field(default_factory=dict)  # test condition -> why it has no rollouts
 
     @property
     def conditions(self) -> list[str]:
@@ -67,8 +68,15 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
                   record_frames=profile.record_frames or modality == "image")
     files, loaded = {}, {}
     plan = [("train", IN_DOMAIN, None, profile.train_rollouts), ("calib", IN_DOMAIN, None, profile.calib_rollouts)]
-    if include_test:
-        plan += [("test", *spec.split_condition(c), profile.test_rollouts) for c in spec.conditions]
+    skipped = {}
+    for c in spec.conditions if include_test else ():
+        variant, disturbance = spec.split_condition(c)
+        if modality == "low_dim" and not common["record_frames"] and spec.variant(variant).appearance_only:
+            # same seeds, same observations: these rollouts would be copies of the in-domain ones
+            skipped[c] = ("changes only appearance: a low_dim policy's rollouts are identical to in_domain's "
+                          "(record_frames = true keeps it, for image detectors)")
+            continue
+        plan.append(("test", variant, disturbance, profile.test_rollouts))
     for split, variant, disturbance, n in plan:
         config = CollectConfig(task, modality, variant, n=n, seed=SEED_BASE[split], disturbance=disturbance, **common)
         path = collect(policy, config, workers=workers)
@@ -77,7 +85,7 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
         loaded[key] = load_rollouts(path, with_frames=common["record_frames"])
     test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
     files["policy"] = cache.file_hash(policy)
-    return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy))
+    return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped)
 
 
 def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
@@ -198,7 +206,9 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     cutoffs = {f"prefix_auroc_q{int(q * 100)}": int(np.quantile(first, q)) + 1 for q in PREFIX_QUANTILES} if first else {}
 
     labels_all = np.array([0 if r.success else 1 for r in sets.test])
-    rows = [
+    rows = [{**base, "pool": f"{c}_within", "metric": "condition_skipped", "value": float("nan"), "reason": why}
+            for c, why in sets.skipped.items()]
+    rows += [
         {**base, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason},
         {**base, "pool": "all", "metric": "calibration_successes", "value": float(len(calib)), "reason": ""},
         {**base, "pool": "all", "metric": "step_latency_ms", "value": latency_ms, "reason": ""},
