@@ -86,11 +86,13 @@ def list_profiles() -> None:
     from fgbench.profile import PROFILES
 
     table = Table(title="profiles")
-    for col in ("profile", "low-dim tasks", "image tasks", "detector seeds", "description"):
+    for col in ("profile", "low-dim tasks", "image tasks", "rollouts per condition", "detectors x seeds",
+                "cold run --all (measured)", "description"):
         table.add_column(col)
     for name, p in PROFILES.items():
-        table.add_row(name, ", ".join(p.low_dim_tasks), ", ".join(p.image_tasks) or "-", str(p.detector_seeds),
-                      p.description)
+        size = f"{p.train_rollouts} train, {p.calib_rollouts} calib, {p.test_rollouts} test"
+        table.add_row(name, ", ".join(p.low_dim_tasks), ", ".join(p.image_tasks) or "-", size,
+                      f"{len(p.detectors)} x {p.detector_seeds}", p.measured or "not measured", p.description)
     console.print(table)
 
 

@@ -34,6 +34,7 @@ class Profile:
     restart_detectors: tuple[str, ...] = ("failguard",)
     restart_seeds: int = 1  # detector seeds of the restart runs (each runs its own episodes)
     timing_cells: tuple[str, ...] = ()  # every profile detector, scored after an injected shift and a slip
+    measured: str = ""  # wall time of a cold `run --all` on the 2-core development machine, as measured
     source: str = ""
 
     def tasks(self, modality: str) -> tuple[str, ...]:
