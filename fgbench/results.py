@@ -16,13 +16,19 @@ def results_dir() -> Path:
 
 
 def upsert_rows(path: Path, rows: list[dict], key: list[str]) -> pd.DataFrame:
-    """Replace the rows of `path` that share `key` values with `rows`; keep the others."""
+    """Write `rows` into the table at `path`, replacing the rows they supersede, and sort by `key`.
+
+    A protocol writes all pools and metrics of one evaluation at once, so when `key` ends with
+    ("pool", "metric") a new row supersedes every old row of its evaluation (same values in the key
+    columns before those two): pools or metrics an earlier run wrote do not linger beside the new
+    ones. Other tables (keyed by e.g. task) supersede rows with the same full key."""
     new = pd.DataFrame(rows)
+    match = key[:-2] if key[-2:] == ["pool", "metric"] else key
     if path.exists():
         old = pd.read_csv(path)
-        if set(key) <= set(old.columns):
-            keys_new = set(map(tuple, new[key].astype(str).values))
-            old = old[[tuple(r) not in keys_new for r in old[key].astype(str).values]]
+        if set(match) <= set(old.columns):
+            superseded = set(map(tuple, new[match].astype(str).values))
+            old = old[[tuple(r) not in superseded for r in old[match].astype(str).values]]
         table = pd.concat([old, new], ignore_index=True)
     else:
         table = new
