@@ -44,7 +44,7 @@ def run_ablation(task: str, modality: str, profile: Profile, ablations: list[str
         variant = profile.with_overrides(detector_config={**profile.detector_config, "failguard": config})
         for seed in seeds:
             rows = cached_evaluate("failguard", seed, sets, variant, task, modality, force=force,
-                                   log=lambda m, name=name: log(f"{m} [{name}]"))
+                                   log=lambda m, name=name: log(f"{m} (ablation: {name})"))
             upsert_rows(out, [{**r, **prov, "ablation": name} for r in rows], key=ABLATION_KEY)
     return out
 
