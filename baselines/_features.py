@@ -13,11 +13,13 @@ std floored at 1e-6 so constant dimensions stay finite), as baselines/distance.p
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Sequence
 
 import numpy as np
 
 from fgbench.data import Frame, Rollout
+from fgbench.detector import Detector
 from fgbench.errors import FgbenchError
 
 INPUTS = ("features", "low_dim")
@@ -128,3 +130,33 @@ class InputStandardiser:
     def _require_fitted(self) -> None:
         if self.mean is None:
             raise FgbenchError(f"{self.name} is not fitted: call fit() before scoring")
+
+
+class SingleFrameDetector(Detector):
+    """A detector that scores every step on its own (Deep SVDD, SimpleNet): subclasses set
+    `self.inputs` (an InputStandardiser) and `self.cfg` in `fit`, and define `_fitted()` and
+    `_score(x)` for a batch of standardised inputs; streaming and batch scoring then agree."""
+
+    def _fitted(self) -> bool:
+        raise NotImplementedError
+
+    def _score(self, x: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _require_fitted(self) -> None:
+        if not self._fitted():
+            raise FgbenchError(f"{self.name} is not fitted: call fit() before scoring")
+
+    def reset(self) -> None:
+        self._require_fitted()
+
+    def step(self, frame: Frame) -> float:
+        self._require_fitted()
+        return float(self._score(self.inputs.frame(frame)[None])[0])
+
+    def score(self, rollout: Rollout) -> np.ndarray:
+        self._require_fitted()
+        return self._score(self.inputs.rollout(rollout))
+
+    def describe(self) -> dict:
+        return asdict(self.cfg)

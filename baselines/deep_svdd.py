@@ -37,16 +37,16 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
-from fgbench.baselines._features import InputStandardiser, split_holdout, training_successes
-from fgbench.data import Frame, Rollout
-from fgbench.detector import Detector, register_detector
+from fgbench.baselines._features import InputStandardiser, SingleFrameDetector, split_holdout, training_successes
+from fgbench.data import Rollout
+from fgbench.detector import register_detector
 from fgbench.errors import FgbenchError
 
 OBJECTIVES = ("one-class", "soft-boundary")
@@ -117,7 +117,7 @@ def _batches(n: int, size: int, rng: np.random.Generator):
 
 
 @register_detector("deep_svdd")
-class DeepSVDD(Detector):
+class DeepSVDD(SingleFrameDetector):
     consumes = "features"
 
     def __init__(self, seed: int = 0, **config):
@@ -224,20 +224,5 @@ class DeepSVDD(Detector):
         dist = ((self.net(torch.as_tensor(x)) - self.c) ** 2).sum(1)
         return (dist - self.R**2).double().numpy()
 
-    def _require_fitted(self) -> None:
-        if self.net is None:
-            raise FgbenchError("deep_svdd is not fitted: call fit() before scoring")
-
-    def reset(self) -> None:
-        self._require_fitted()
-
-    def step(self, frame: Frame) -> float:
-        self._require_fitted()
-        return float(self._score(self.inputs.frame(frame)[None])[0])
-
-    def score(self, rollout: Rollout) -> np.ndarray:
-        self._require_fitted()
-        return self._score(self.inputs.rollout(rollout))
-
-    def describe(self) -> dict:
-        return asdict(self.cfg)
+    def _fitted(self) -> bool:
+        return self.net is not None

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -50,9 +50,9 @@ import torch
 from sklearn.neighbors import NearestNeighbors
 from torch import nn
 
-from fgbench.baselines._features import InputStandardiser, split_holdout, training_successes
-from fgbench.data import Frame, Rollout
-from fgbench.detector import Detector, register_detector
+from fgbench.baselines._features import InputStandardiser, SingleFrameDetector, split_holdout, training_successes
+from fgbench.data import Rollout
+from fgbench.detector import register_detector
 from fgbench.errors import FgbenchError
 
 
@@ -105,7 +105,7 @@ class SimpleNetModel(nn.Module):
 
 
 @register_detector("simplenet")
-class SimpleNet(Detector):
+class SimpleNet(SingleFrameDetector):
     consumes = "features"
 
     def __init__(self, seed: int = 0, **config):
@@ -198,20 +198,5 @@ class SimpleNet(Detector):
     def _score(self, x: np.ndarray) -> np.ndarray:
         return self.model(torch.as_tensor(x)).double().numpy()
 
-    def _require_fitted(self) -> None:
-        if self.model is None:
-            raise FgbenchError("simplenet is not fitted: call fit() before scoring")
-
-    def reset(self) -> None:
-        self._require_fitted()
-
-    def step(self, frame: Frame) -> float:
-        self._require_fitted()
-        return float(self._score(self.inputs.frame(frame)[None])[0])
-
-    def score(self, rollout: Rollout) -> np.ndarray:
-        self._require_fitted()
-        return self._score(self.inputs.rollout(rollout))
-
-    def describe(self) -> dict:
-        return asdict(self.cfg)
+    def _fitted(self) -> bool:
+        return self.model is not None
