@@ -448,10 +448,19 @@ def leaderboard(
     console.print(f"wrote {path}", highlight=False)
 
 
-@app.command("report", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def report() -> None:
-    """Plots and the report from results/. [not built yet]"""
-    _not_built("report", "plots (run --all issue).")
+@app.command("report")
+def report(
+    profile: str = typer.Option("default", "--profile", "-p", help="Whose results: smoke, default, paper."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Directory for index.html and the PNGs "
+                                       "(default: results/<profile>/report)."),
+) -> None:
+    """Figures (ROC/PR, score curves, FailGuard t-SNE and noise shell) and an HTML page with the tables, from
+    results/ and what the cache already holds (nothing is recollected or refitted)."""
+    from fgbench.report import build_report
+
+    result = _guard(build_report, profile, out=out, log=lambda m: console.print(m, highlight=False))
+    console.print(f"wrote {result.index} ({len(result.drawn)} figures, {len(result.missing)} not drawn)",
+                  highlight=False)
 
 
 if __name__ == "__main__":  # pragma: no cover

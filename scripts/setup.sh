@@ -23,6 +23,17 @@ if [ ${#missing[@]} -gt 0 ]; then
   fi
 fi
 
+# 1b. A headless browser: tests/test_report.py opens the `fgbench report` page in it.
+if ! command -v chromium >/dev/null && ! command -v chromium-browser >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "setup: installing chromium (headless browser for the report test)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  else
+    echo "setup: WARNING: chromium is missing; tests/test_report.py will fail." >&2
+    echo "setup: install it with: sudo apt-get install -y chromium" >&2
+  fi
+fi
+
 # 2. Virtual environment.
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)

@@ -233,9 +233,15 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     return rows
 
 
+def scores_path(task: str, modality: str, detector: str, seed: int, files: dict[str, str]) -> Path:
+    """Where one evaluation's per-step test scores are cached (`files`: RolloutSets.files, as in the
+    results rows' rollout_files); written by _save_scores, read by `fgbench report`."""
+    return cache.artifact_path("scores", f"{task}-{modality}-{detector}-s{seed}", files, suffix=".npz")
+
+
 def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau) -> None:
     """Per-step test scores, for plots (score curves, restart figures)."""
-    path = cache.artifact_path("scores", f"{task}-{modality}-{detector}-s{seed}", sets.files, suffix=".npz")
+    path = scores_path(task, modality, detector, seed, sets.files)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(
