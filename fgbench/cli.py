@@ -29,11 +29,22 @@ def main(
     task_file: List[Path] = typer.Option(
         [], "--task-file", help="Extra task file (TOML, same schema as tasks/*.toml); repeatable."
     ),
+    backend: Optional[str] = typer.Option(
+        None, "--backend", help="Where rollouts run: local (worker processes, default) or ray (FGBENCH_BACKEND)."
+    ),
+    address: Optional[str] = typer.Option(
+        None, "--address", help="Ray cluster to join (auto, host:port; implies --backend ray; default: a local "
+                                "Ray instance) (FGBENCH_RAY_ADDRESS)."
+    ),
 ) -> None:
     from fgbench.taskspec import load_task_file
 
     for path in task_file:
         _guard(load_task_file, path)
+    if backend is not None or address is not None:
+        from fgbench.parallel import set_backend
+
+        _guard(set_backend, backend or "ray", address)
 
 
 def _guard(fn, *args, **kwargs):
@@ -134,12 +145,6 @@ def env_check(
 
 
 # ---------------------------------------------------------------------------------------------
-# Commands that later issues build. Until then they say so and fail, rather than pretend.
-def _not_built(command: str, what: str) -> None:
-    err_console.print(f"[bold yellow]fgbench {command} is not built yet[/]: {what}", highlight=False)
-    raise typer.Exit(3)
-
-
 demos_app = typer.Typer(help="Scripted-expert demonstrations (robomimic HDF5).", invoke_without_command=True)
 app.add_typer(demos_app, name="demos")
 

@@ -29,13 +29,6 @@ def test_list_detectors_and_profiles():
     assert result.exit_code == 0 and all(p in result.output for p in ("smoke", "default", "paper"))
 
 
-def test_unbuilt_commands_say_so_and_fail():
-    for command in ("report",):
-        result = runner.invoke(app, [command, "--all"])
-        assert result.exit_code != 0
-        assert "not built yet" in result.output
-
-
 def test_env_check_unknown_task_names_the_known_ones():
     result = runner.invoke(app, ["env-check", "--task", "stack"], env={"COLUMNS": "200"})
     assert result.exit_code == 2
