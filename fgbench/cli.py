@@ -41,10 +41,9 @@ def main(
 
     for path in task_file:
         _guard(load_task_file, path)
-    if backend is not None or address is not None:
-        from fgbench.parallel import set_backend
+    from fgbench.parallel import set_backend
 
-        _guard(set_backend, backend or "ray", address)
+    _guard(set_backend, backend or ("ray" if address else None), address)  # neither: FGBENCH_BACKEND decides
 
 
 def _guard(fn, *args, **kwargs):
