@@ -141,9 +141,16 @@ def _detection_cell(task: str, modality: str, cell: _Cell, paper: dict) -> list[
         flag = " — **insufficient: not ranked**" if insufficient else ""
         out += [f"Pooled test set: {n_fail} failures, {n_success} successes; prevalence {prev:.3f} "
                 f"(= the AUPRC of a detector that knows nothing; chance AUROC 0.5){flag}.", ""]
+    warmup = cell.stat(keys[0], "all", "warmup_steps")[0] if keys else math.nan
+    if not math.isnan(warmup):
+        out += [f"Warm-up diagnostics (not the ranking): *AUROC after warm-up* leaves the first {warmup:.0f} steps "
+                f"out of each rollout's max; *max in warm-up* is the fraction of test rollouts whose max falls in "
+                f"them. A large gap between the two AUROCs means the start of an episode, not what follows, "
+                f"decides the score.", ""]
     best = {m: (None if _insufficient(cell, "pooled") else _best(cell, keys, "pooled", m)) for m in ("auroc", "auprc")}
     header = ["detector", "AUROC", "AUPRC", "TPR@5%FPR", "FPR@τ", "TPR@τ", "bal. acc@τ", "first alarm (frac.)",
-              "prefix AUROC (median success time)", "OoD-success false alarms", "ms/step", "paper AUROC / AUPRC"]
+              "prefix AUROC (median success time)", "AUROC after warm-up", "max in warm-up", "OoD-success false alarms",
+              "ms/step", "paper AUROC / AUPRC"]
     rows = []
     for k in keys:
         row = [k + (" *(sanity)*" if _is_sanity(k) else "")]
@@ -151,7 +158,7 @@ def _detection_cell(task: str, modality: str, cell: _Cell, paper: dict) -> list[
             text = _fmt(*cell.stat(k, "pooled", m)[:2])
             row.append(f"**{text}**" if best[m] == k and text != "–" else text)
         for m in ("tpr_at_fpr_5", "fpr", "tpr", "balanced_accuracy", "detection_fraction", "prefix_auroc_q50",
-                  "ood_success_false_alarm_rate"):
+                  "auroc_after_warmup", "max_in_warmup_fraction", "ood_success_false_alarm_rate"):
             row.append(_fmt(cell.stat(k, "pooled", m)[0], digits=2))
         row.append(_fmt(cell.stat(k, "all", "step_latency_ms")[0], digits=2))
         p = paper.get(k)

@@ -21,9 +21,18 @@ class Value:
     reason: str = ""  # why it is undefined, when value is NaN
 
 
-def trajectory_scores(step_scores: list[np.ndarray], upto: int | None = None) -> np.ndarray:
-    """Max over time of each rollout's scores (over its first `upto` steps when given)."""
-    return np.array([np.max(s[:upto]) if len(s[:upto]) else -np.inf for s in step_scores], dtype=np.float64)
+def trajectory_scores(step_scores: list[np.ndarray], upto: int | None = None, start: int = 0) -> np.ndarray:
+    """Max over time of each rollout's scores (over steps start .. upto-1 when given)."""
+    return np.array([np.max(s[start:upto]) if len(s[start:upto]) else -np.inf for s in step_scores],
+                    dtype=np.float64)
+
+
+def max_in_first_steps(step_scores: list[np.ndarray], steps: int) -> Value:
+    """Fraction of rollouts whose max score falls within their first `steps` steps (first maximum
+    on ties). High values mean the start of an episode, not what follows, decides the ranking."""
+    if not len(step_scores):
+        return Value(NAN, "no rollouts in this set")
+    return Value(float(np.mean([int(np.argmax(s)) < steps for s in step_scores])))
 
 
 def _two_classes(labels: np.ndarray) -> str:

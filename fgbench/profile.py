@@ -24,6 +24,10 @@ class Profile:
     test_rollouts: int = 30  # per condition
     record_frames: bool = False  # detector-camera frames for low_dim rollouts (image detectors need them)
     alpha: float = 0.05  # nominal false-alarm rate of the calibrated threshold
+    # Diagnostic, not the headline: AUROC/AUPRC also with the first `warmup_steps` steps left out of
+    # the max, and the fraction of rollouts whose max falls in them (0 = skip). Partial windows and
+    # the variable start of an episode can decide "max over time" on their own.
+    warmup_steps: int = 16
     horizon: dict = field(default_factory=dict)  # task -> fixed rollout length, if not the task's
     detector_config: dict = field(default_factory=dict)  # detector -> constructor overrides
     policy_config: dict = field(default_factory=dict)  # modality -> PolicyConfig overrides

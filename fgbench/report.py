@@ -124,15 +124,10 @@ def find_rollout_file(task: str, modality: str, file_hash: str) -> Path | None:
 
 
 def failguard_pickle(task: str, modality: str, seed: int, files: dict, config: dict, alpha: float) -> Path:
-    """Where `detection.calibrated_detector` caches the fitted FailGuard of these rollouts.
+    """Where `detection.calibrated_detector` caches the fitted FailGuard of these rollouts."""
+    from fgbench.protocols.detection import detector_path
 
-    The same key as there (training/calibration/policy hashes, config, alpha, code version);
-    tests/test_report.py checks that the two agree."""
-    from fgbench.protocols.detection import code_version
-
-    inputs = {k: v for k, v in files.items() if k in ("train", "calib", "policy")}
-    return cache.artifact_path("detectors", f"{task}-{modality}-failguard-s{seed}", inputs, config, alpha,
-                               code_version("failguard"), suffix=".pkl")
+    return detector_path(task, modality, "failguard", seed, files, config, alpha)
 
 
 # ----------------------------------------------------------------------------------------------

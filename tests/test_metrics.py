@@ -70,3 +70,15 @@ def test_prefix_scores_use_only_the_first_steps():
     traj = [np.array([0.1, 0.2, 0.9]), np.array([0.3, 0.1])]
     np.testing.assert_array_equal(M.trajectory_scores(traj, upto=2), [0.2, 0.3])
     np.testing.assert_array_equal(M.trajectory_scores(traj), [0.9, 0.3])
+
+
+def test_warmup_diagnostics_leave_out_the_first_steps():
+    # successes peak at the start (a partial-window artefact), failures later
+    ok = [np.r_[0.9, np.full(9, 0.1)], np.r_[0.8, np.full(9, 0.2)]]
+    fail = [np.r_[0.1, 0.1, 0.1, np.full(7, 0.5)], np.r_[0.2, 0.2, 0.2, np.full(7, 0.6)]]
+    labels = [0, 0, 1, 1]
+    assert M.auroc(labels, M.trajectory_scores(ok + fail)).value == 0.0  # the start decides the max
+    assert M.auroc(labels, M.trajectory_scores(ok + fail, start=3)).value == 1.0
+    np.testing.assert_array_equal(M.trajectory_scores(ok, start=1, upto=3), [0.1, 0.2])
+    assert M.max_in_first_steps(ok + fail, 3).value == 0.5
+    assert math.isnan(M.max_in_first_steps([], 3).value)

@@ -134,3 +134,18 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     text = board.read_text()
     assert "### lift / low_dim" in text and "insufficient" in text
     assert df.git_commit.iloc[0] in text  # provenance of every row is shown
+
+
+def test_fit_version_ignores_protocol_edits_that_code_version_sees(monkeypatch):
+    """Cached fits survive a change to scoring/metrics code; cached evaluations do not."""
+    from pathlib import Path
+
+    from fgbench.protocols import detection as D
+
+    fit, code = D.fit_version("mahalanobis"), D.code_version("mahalanobis")
+    assert fit != D.fit_version("failguard") and code != fit  # knn shares mahalanobis's module
+    real_read = Path.read_text
+    edited = lambda self, *a, **k: real_read(self, *a, **k) + ("\n# edit" if self.name == "detection.py" else "")  # noqa
+    monkeypatch.setattr(Path, "read_text", edited)
+    assert D.fit_version("mahalanobis") == fit  # fit code is read function by function, not the file
+    assert D.code_version("mahalanobis") != code

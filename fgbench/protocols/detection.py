@@ -100,7 +100,7 @@ def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
     return pools
 
 
-def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int]) -> dict[str, M.Value]:
+def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int], warmup: int = 0) -> dict[str, M.Value]:
     traj = M.trajectory_scores(step_scores)
     out = {
         "auroc": M.auroc(labels, traj),
@@ -114,6 +114,11 @@ def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int])
         out.update(M.detection_times(step_scores, labels, threshold))
     for name, cut in cutoffs.items():
         out[name] = M.auroc(labels, M.trajectory_scores(step_scores, upto=cut))
+    if warmup > 0:  # diagnostics: how much of the ranking the first `warmup` steps decide
+        late = M.trajectory_scores(step_scores, start=warmup)
+        out["auroc_after_warmup"] = M.auroc(labels, late)
+        out["auprc_after_warmup"] = M.auprc(labels, late)
+        out["max_in_warmup_fraction"] = M.max_in_first_steps(step_scores, warmup)
     return out
 
 
@@ -154,9 +159,7 @@ def calibrated_detector(detector: str, seed: int, sets: RolloutSets, profile: Pr
     reason = get_detector(detector).unavailable_reason(**config)
     if reason is not None:
         raise FgbenchError(f"detector {detector!r} cannot run here: {reason}")
-    inputs = {k: v for k, v in sets.files.items() if k in ("train", "calib", "policy")}
-    path = cache.artifact_path("detectors", f"{task}-{modality}-{detector}-s{seed}", inputs, config,
-                               profile.alpha, code_version(detector), suffix=".pkl")
+    path = detector_path(task, modality, detector, seed, sets.files, config, profile.alpha)
     if path.exists() and not force:
         payload = load_detector_payload(path)
     else:
@@ -169,6 +172,16 @@ def calibrated_detector(detector: str, seed: int, sets: RolloutSets, profile: Pr
                 pickle.dump(payload, f)
     return Calibrated(payload["detector"], M.Value(payload["threshold"], payload["reason"]), payload["calib_scores"],
                       payload["fit_seconds"], payload["training_rollouts"], path)
+
+
+def detector_path(task: str, modality: str, detector: str, seed: int, files: dict[str, str], config: dict,
+                  alpha: float) -> Path:
+    """Where the fitted, calibrated detector of (task, modality, detector, seed) is cached: keyed by
+    the training/calibration rollouts and policy (`files`: RolloutSets.files), config, alpha and the
+    fit code's version. Read by calibrated_detector and `fgbench report`."""
+    inputs = {k: v for k, v in files.items() if k in ("train", "calib", "policy")}
+    return cache.artifact_path("detectors", f"{task}-{modality}-{detector}-s{seed}", inputs, config, alpha,
+                               fit_version(detector), suffix=".pkl")
 
 
 def load_detector_payload(path: str | Path) -> dict:
@@ -214,6 +227,7 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
         {**base, "pool": "all", "metric": "step_latency_ms", "value": latency_ms, "reason": ""},
         {**base, "pool": "all", "metric": "fit_seconds", "value": fit_seconds, "reason": ""},
         {**base, "pool": "all", "metric": "training_rollouts", "value": float(fitted.training_rollouts), "reason": ""},
+        {**base, "pool": "all", "metric": "warmup_steps", "value": float(profile.warmup_steps), "reason": ""},
     ]
     for name, cut in cutoffs.items():
         rows.append({**base, "pool": "all", "metric": f"{name}_cutoff_step", "value": float(cut), "reason": ""})
@@ -227,7 +241,8 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
         n_fail, n_success = int(labels.sum()), int(len(labels) - labels.sum())
         counts = {"n_fail": n_fail, "n_success": n_success,
                   "insufficient": bool(min(n_fail, n_success) < MIN_CLASS_COUNT)}
-        for metric, v in _metric_rows(labels, [test_scores[i] for i in idx], tau.value, cutoffs).items():
+        for metric, v in _metric_rows(labels, [test_scores[i] for i in idx], tau.value, cutoffs,
+                                      profile.warmup_steps).items():
             rows.append({**base, "pool": pool, "metric": metric, "value": v.value, "reason": v.reason, **counts})
     _save_scores(task, modality, detector, seed, sets, test_scores, tau.value)
     return rows
@@ -250,15 +265,28 @@ def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau)
                 **{f"scores_{i}": s for i, s in enumerate(scores)})
 
 
-def code_version(detector: str) -> str:
-    """Hash of the source that decides a detector's result rows: the modules of its class and
-    bases, this protocol and the metrics. Part of every evaluation's cache key, so editing a
-    detector re-evaluates it instead of reusing rows under the new commit's name."""
+def _detector_sources(detector: str) -> list[str]:
+    """Source of the modules of a detector's class and its bases (a plug-in's own package too)."""
     modules = {sys.modules[c.__module__] for c in get_detector(detector).__mro__
                if c.__module__ in sys.modules and c.__module__.split(".")[0] not in sys.stdlib_module_names}
-    modules |= {sys.modules[__name__], M}  # a plug-in detector's own package counts too
     files = sorted({inspect.getsourcefile(m) for m in modules} - {None})
-    return cache.config_hash([Path(f).read_text() for f in files])
+    return [Path(f).read_text() for f in files]
+
+
+def fit_version(detector: str) -> str:
+    """Hash of the source a fitted, calibrated detector depends on: its class modules, the fit and
+    calibration functions and the metrics they use. Scoring or metric changes elsewhere in this
+    protocol then rescore cached fits instead of refitting them."""
+    fit_code = [inspect.getsource(fn) for fn in (fit_and_calibrate, calibrated_detector, M.trajectory_scores,
+                                                  M.conformal_threshold)]
+    return cache.config_hash(_detector_sources(detector), fit_code)
+
+
+def code_version(detector: str) -> str:
+    """Hash of the source that decides a detector's result rows: its fit version, this protocol
+    and the metrics. Part of every evaluation's cache key, so editing a detector or the protocol
+    re-evaluates it instead of reusing rows under the new commit's name."""
+    return cache.config_hash(fit_version(detector), Path(__file__).read_text(), Path(inspect.getsourcefile(M)).read_text())
 
 
 def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
