@@ -16,6 +16,9 @@ class UnknownNameError(FgbenchError, KeyError):
     def __str__(self) -> str:  # KeyError would otherwise wrap the message in quotes
         return self.args[0]
 
+    def __reduce__(self):  # rebuilt from its own fields when a worker process sends it back
+        return type(self), (self.kind, self.name, self.known)
+
 
 class SpecError(FgbenchError, ValueError):
     """A task or profile file that does not follow the schema."""

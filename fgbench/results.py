@@ -1,4 +1,5 @@
-"""Result tables under results/: tidy CSV rows, upserted by key, written atomically."""
+"""Result tables under results/: tidy CSV rows (and the same table as Parquet beside it), upserted by
+key, written atomically."""
 
 from __future__ import annotations
 
@@ -35,4 +36,14 @@ def upsert_rows(path: Path, rows: list[dict], key: list[str]) -> pd.DataFrame:
     table = table.sort_values(key, kind="stable").reset_index(drop=True)
     with atomic_path(path) as tmp:
         table.to_csv(tmp, index=False)
+    write_parquet(table, path.with_suffix(".parquet"))
     return table
+
+
+def write_parquet(table: pd.DataFrame, path: Path) -> None:
+    """The CSV's table as Parquet (typed columns; mixed-type object columns stored as text)."""
+    table = table.copy()
+    for col in table.columns[table.dtypes == object]:
+        table[col] = table[col].map(lambda v: None if v is None or (isinstance(v, float) and pd.isna(v)) else str(v))
+    with atomic_path(path) as tmp:
+        table.to_parquet(tmp, index=False)

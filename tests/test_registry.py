@@ -78,3 +78,12 @@ def test_broken_plugin_gives_a_clear_error(monkeypatch):
     reg = Registry("detector", entry_point_group="fgbench.detectors")
     with pytest.raises(FgbenchError, match="could not load detector plug-in 'broken'"):
         reg.names()
+
+
+def test_unknown_name_errors_survive_a_worker_process_boundary():
+    import pickle
+
+    from fgbench.errors import UnknownNameError
+
+    err = pickle.loads(pickle.dumps(UnknownNameError("task", "stack", ["lift", "can"])))
+    assert str(err) == "unknown task 'stack'; known tasks: can, lift" and err.known == ["can", "lift"]

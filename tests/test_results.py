@@ -27,3 +27,15 @@ def test_a_rerun_replaces_its_whole_evaluation_and_keeps_the_others(tmp_path):
                 key=["task", "variant"])
     table = upsert_rows(policies, [{"task": "lift", "variant": "a", "rate": 3}], key=["task", "variant"])
     assert sorted(table.rate) == [2, 3]
+
+
+def test_every_table_is_also_written_as_parquet(tmp_path):
+    path = tmp_path / "detection.csv"
+    rows = [{**_row(0, "pooled", 0.5), "reason": "", "n_fail": 3}, {**_row(1, "pooled", float("nan")),
+                                                                   "reason": "no failures in this set"}]
+    table = upsert_rows(path, rows, key=KEY)
+    parquet = pd.read_parquet(path.with_suffix(".parquet"))
+    assert list(parquet.columns) == list(table.columns) and len(parquet) == 2
+    assert parquet.value.iloc[0] == 0.5 and pd.isna(parquet.value.iloc[1])
+    assert list(parquet.reason.fillna("")) == ["", "no failures in this set"]
+
