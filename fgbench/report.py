@@ -183,14 +183,9 @@ def _figure(width: float, height: float):
     return Figure(figsize=(width, height), layout="constrained")
 
 
-def _readable(path: Path) -> None:
-    os.chmod(path, 0o644)  # atomic_path's temporary files are private (0600); a report is for reading
-
-
 def _save(fig, path: Path) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
-    _readable(path)
 
 
 def _colours(detectors: list[str]) -> dict[str, tuple]:
@@ -672,7 +667,6 @@ def build_report(profile: str = "default", out: Path | None = None, results: Pat
     index = out / "index.html"
     with atomic_path(index) as tmp:
         Path(tmp).write_text(_page(profile, results, figures, tables))
-    _readable(index)
     report = Report(out, index, figures)
     for f in report.missing:
         log(f"report: not drawn: {f.title}: {f.missing}")
