@@ -452,6 +452,25 @@ def leaderboard(
     console.print(f"wrote {path}", highlight=False)
 
 
+@app.command("bench")
+def bench(
+    quick: bool = typer.Option(False, "--quick", help="Small sizes: a couple of minutes instead of 10-15."),
+    select: Optional[str] = typer.Option(None, "-k", help="Only benchmarks matching this pytest -k expression."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="CSV to write (default: results/bench.csv)."),
+) -> None:
+    """Performance figures (detector latency, monitoring overhead, rollout throughput, rendering, training,
+    scaling), each against its baseline measured in the same run -> results/bench.csv."""
+    from fgbench.bench import load_line, run_bench, table
+
+    path, rows, rc = _guard(run_bench, quick=quick, select=select, out=out)
+    console.print(table(rows))
+    console.print(load_line(rows), highlight=False)
+    console.print(f"wrote {path}", highlight=False)
+    if rc != 0:
+        err_console.print(f"[bold red]some benchmarks failed[/] (pytest exit code {rc}); their rows say so")
+        raise typer.Exit(1)
+
+
 @app.command("report")
 def report(
     profile: str = typer.Option("default", "--profile", "-p", help="Whose results: smoke, default, paper."),
