@@ -29,7 +29,7 @@ from benchutil import QUICK, measure_memory, set_figure, size
 TASKS = ["lift"] if QUICK else ["lift", "can"]
 N_ROLLOUTS = size(4, 2)
 ROUNDS = size(3, 1)
-N_PARALLEL = size(8, 4)
+N_PARALLEL = size(16, 4)
 PARALLEL_ROUNDS = size(2, 1)
 
 

@@ -454,7 +454,7 @@ def leaderboard(
 
 @app.command("bench")
 def bench(
-    quick: bool = typer.Option(False, "--quick", help="Small sizes: a couple of minutes instead of 10-15."),
+    quick: bool = typer.Option(False, "--quick", help="Small sizes: about 2 minutes instead of about 8 (2-core machine)."),
     select: Optional[str] = typer.Option(None, "-k", help="Only benchmarks matching this pytest -k expression."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="CSV to write (default: results/bench.csv)."),
 ) -> None:
