@@ -117,8 +117,8 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
         for sampler in _iter_samplers(self.placement_initializer):
             sampler.rng = self.rng
 
-    def _initialize_sim(self, *args, **kwargs):
-        base._initialize_sim(self, *args, **kwargs)
+    def _reset_internal(self):
+        base._reset_internal(self)  # robosuite creates the offscreen render context here, not earlier
         ctx = getattr(self.sim, "_render_context_offscreen", None)
         if fast_render and ctx is not None:
             # Shadows and reflections double the cost of a software-rendered frame; demonstrations and
@@ -129,7 +129,7 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
             ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
     cls_name = f"Fgbench_{env_name}_{variant.name}_{len(_VARIANT_CLASSES)}"
-    cls = type(cls_name, (base,), {"_load_model": _load_model, "_initialize_sim": _initialize_sim})
+    cls = type(cls_name, (base,), {"_load_model": _load_model, "_reset_internal": _reset_internal})
     _VARIANT_CLASSES[key] = cls
     return cls
 

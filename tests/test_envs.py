@@ -37,6 +37,17 @@ def test_every_variant_builds_and_steps_image(task, variant):
         assert not np.array_equal(obs2["robot0_eef_pos"], np.zeros(3))
 
 
+def test_fast_render_really_turns_shadows_and_reflections_off():
+    flags = mujoco.mjtRndFlag
+    with make_env("lift", "in_domain", "image") as env:
+        env.reset(0)
+        scn = env.env.sim._render_context_offscreen.scn
+        assert scn.flags[flags.mjRND_SHADOW] == 0 and scn.flags[flags.mjRND_REFLECTION] == 0
+        env.reset(1)  # a hard reset builds a new render context: the flags must follow it
+        scn = env.env.sim._render_context_offscreen.scn
+        assert scn.flags[flags.mjRND_SHADOW] == 0 and scn.flags[flags.mjRND_REFLECTION] == 0
+
+
 def test_images_are_right_way_up():
     """MuJoCo renders bottom-up; the observation must be that render flipped (top row first)."""
     with make_env("lift", "in_domain", "image") as env:
