@@ -151,11 +151,7 @@ class TaskEnv:
         self.spec: TaskSpec = get_task(config.task)
         self.variant: VariantSpec = self.spec.variant(config.variant)
         self.modality = self.spec.modality(config.modality)
-        cameras = list(self.modality.cameras)
-        if config.record_frames and self.spec.frame_camera not in cameras:
-            cameras.append(self.spec.frame_camera)
-        self.cameras = tuple(cameras)
-        self.image_size = self.modality.image_size if config.modality == "image" else 84
+        self.cameras, self.image_size = _cameras(config)
         self.env_name = self.variant.env_name or self.spec.env_name
         self.env_kwargs = {**self.spec.env_kwargs, **self.variant.env_kwargs}
 
@@ -241,29 +237,7 @@ class TaskEnv:
         return np.asarray(self.env.sim.get_state().flatten())
 
     def env_args(self) -> dict:
-        """robomimic's `data.attrs["env_args"]`, plus the fgbench task/variant that produced it."""
-        return {
-            "env_name": self.env_name,
-            "env_version": self._robosuite_version,
-            "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
-            "env_kwargs": {
-                "robots": list(self.spec.robots),
-                "control_freq": CONTROL_FREQ,
-                "horizon": self.spec.horizon,
-                "reward_shaping": False,
-                "camera_names": list(self.cameras),
-                "camera_heights": self.image_size,
-                "camera_widths": self.image_size,
-                "controller": "BASIC",
-                **self.env_kwargs,
-            },
-            "fgbench": {
-                "task": self.config.task,
-                "variant": self.config.variant,
-                "modality": self.config.modality,
-                "fast_render": self.config.fast_render,
-            },
-        }
+        return env_args(self.config)
 
     def env_args_json(self) -> str:
         return json.dumps(self.env_args(), sort_keys=True)
@@ -276,6 +250,48 @@ class TaskEnv:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _cameras(config: EnvConfig) -> tuple[tuple[str, ...], int]:
+    """The cameras a TaskEnv of `config` renders, and their image size."""
+    spec = get_task(config.task)
+    modality = spec.modality(config.modality)
+    cameras = list(modality.cameras)
+    if config.record_frames and spec.frame_camera not in cameras:
+        cameras.append(spec.frame_camera)
+    return tuple(cameras), (modality.image_size if config.modality == "image" else 84)
+
+
+def env_args(config: EnvConfig) -> dict:
+    """robomimic's `data.attrs["env_args"]` of a TaskEnv of `config`, plus the fgbench
+    task/variant that produced it; computed without building the environment (seconds saved per file)."""
+    from importlib.metadata import version
+
+    spec = get_task(config.task)
+    variant = spec.variant(config.variant)
+    cameras, image_size = _cameras(config)
+    return {
+        "env_name": variant.env_name or spec.env_name,
+        "env_version": version("robosuite"),
+        "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+        "env_kwargs": {
+            "robots": list(spec.robots),
+            "control_freq": CONTROL_FREQ,
+            "horizon": spec.horizon,
+            "reward_shaping": False,
+            "camera_names": list(cameras),
+            "camera_heights": image_size,
+            "camera_widths": image_size,
+            "controller": "BASIC",
+            **spec.env_kwargs, **variant.env_kwargs,
+        },
+        "fgbench": {
+            "task": config.task,
+            "variant": config.variant,
+            "modality": config.modality,
+            "fast_render": config.fast_render,
+        },
+    }
 
 
 def make_env(task: str, variant: str = "in_domain", modality: str = "low_dim", **kwargs) -> TaskEnv:

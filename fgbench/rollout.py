@@ -18,7 +18,7 @@ import numpy as np
 
 from fgbench import cache
 from fgbench.data import Rollout
-from fgbench.envs import EnvConfig, TaskEnv
+from fgbench.envs import EnvConfig, TaskEnv, env_args
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
 from fgbench.policy import BCPolicy, load_policy
@@ -165,10 +165,8 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
                             description=f"rollouts {config.task}/{config.modality}/{config.condition}",
                             rate=lambda ep: f"{len(ep) / ep.attrs['seconds']:.0f} steps/s")
     env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
-    with TaskEnv(env_config) as env:
-        env_args = env.env_args()
     n_success = sum(bool(ep.attrs["success"]) for ep in episodes)
-    write_dataset(path, episodes, env_args,
+    write_dataset(path, episodes, env_args(env_config),
                   attrs={"config": asdict(config), "policy_hash": phash, "successes": n_success,
                          "policy_path": str(policy_path)},
                   link_frames_to=f"{spec.frame_camera}_image")

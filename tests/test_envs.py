@@ -243,3 +243,20 @@ materials = [{ material = "no_mat", specular = 0.5 }]
         make_env("bad_lift", "ood_sampler")
     with pytest.raises(SpecError, match="material 'no_mat' not in this environment"):
         make_env("bad_lift", "ood_material")
+
+
+@pytest.mark.parametrize("config", [("lift", "in_domain", "low_dim", False), ("can", "ood_object", "image", True),
+                                    ("transport", "in_domain", "low_dim", True)])
+def test_env_args_describe_the_built_environment_without_building_one(config):
+    from fgbench.envs import EnvConfig, TaskEnv, env_args
+
+    cfg = EnvConfig(*config[:3], record_frames=config[3])
+    args = env_args(cfg)
+    with TaskEnv(cfg) as env:
+        assert args["env_name"] == env.env_name == type(env.env).__mro__[1].__name__
+        assert args["env_kwargs"]["camera_names"] == list(env.cameras)
+        if env.cameras:  # without cameras robosuite is given a placeholder it never renders
+            assert list(env.cameras) == list(env.env.camera_names)
+        assert args["env_kwargs"]["camera_heights"] == env.image_size
+        assert {k: args["env_kwargs"][k] for k in env.env_kwargs} == env.env_kwargs
+        assert args["env_kwargs"]["horizon"] == env.spec.horizon
