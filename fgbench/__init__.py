@@ -9,3 +9,13 @@ __version__ = "0.1.0"
 # choose osmesa or glfw by setting MUJOCO_GL themselves.
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+# torch's optimisers import torch._dynamo, which loads triton's libtriton.so when triton is
+# installed (the CUDA torch wheel pins it). Its bundled LLVM segfaults in its static initialisers
+# when Mesa's software renderer has already loaded libLLVM into the process (measured: render one
+# MuJoCo frame, then create torch.optim.Adam). fgbench compiles no GPU kernels, so torch is told
+# triton is absent; FGBENCH_ALLOW_TRITON=1 keeps it for a user who needs it (and renders elsewhere).
+if os.environ.get("FGBENCH_ALLOW_TRITON") != "1":
+    import sys
+
+    sys.modules.setdefault("triton", None)  # `import triton` now raises ImportError: torch runs without it

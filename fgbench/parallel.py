@@ -21,10 +21,13 @@ with the tasks.
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import os
 import socket
+import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Sequence, TypeVar
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -139,13 +142,52 @@ def run_parallel(fn: Callable[[T], R], items: Sequence[T], *, workers: int | Non
             for i, item in enumerate(items):
                 done(i, fn(item))
             return results
-        # spawn, not fork: MuJoCo's GL contexts and torch's thread pools do not survive a fork.
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=single_thread) as pool:
-            futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+        pool = _local_pool(workers)
+        futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+        try:
             for fut in as_completed(futures):
                 done(futures[fut], fut.result())
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            if isinstance(sys.exc_info()[1], BrokenProcessPool):
+                _close_local_pool()  # a worker died: the next call starts fresh ones
+            raise
     return results
+
+
+# ---------------------------------------------------------------------------------------------
+# The local backend: one pool of worker processes, kept for the whole process. Starting a worker
+# (spawn, import torch and robosuite) costs seconds, and a run calls run_parallel once per rollout
+# file; the workers' cached environments and policies also carry over between calls.
+_pool: dict = {}  # {"key": (workers, environment snapshot), "pool": ProcessPoolExecutor}
+
+
+def _pool_key(workers: int) -> tuple:
+    # workers inherit the environment at start; if the settings they read change, start new ones
+    env = tuple(sorted((k, v) for k, v in os.environ.items()
+                       if k.startswith("FGBENCH_") or k in FORWARDED_VARS or k in THREAD_VARS))
+    return workers, env
+
+
+def _local_pool(workers: int) -> ProcessPoolExecutor:
+    key = _pool_key(workers)
+    if _pool.get("key") != key:
+        _close_local_pool()
+        # spawn, not fork: MuJoCo's GL contexts and torch's thread pools do not survive a fork.
+        ctx = mp.get_context("spawn")
+        _pool.update(key=key, pool=ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=single_thread))
+    return _pool["pool"]
+
+
+def _close_local_pool() -> None:
+    pool = _pool.pop("pool", None)
+    _pool.clear()
+    if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+atexit.register(_close_local_pool)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ and failures are equally long and episode length carries no label information.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -58,9 +59,11 @@ _WORKER: dict = {}
 
 
 def _worker_state(policy_path: str, env_config: EnvConfig) -> tuple[BCPolicy, TaskEnv]:
-    if _WORKER.get("policy_path") != policy_path:
+    st = os.stat(policy_path)
+    key = (policy_path, st.st_size, st.st_mtime_ns)  # workers outlive a call: a retrained file is reloaded
+    if _WORKER.get("policy_key") != key:
         _WORKER["policy"] = load_policy(policy_path)
-        _WORKER["policy_path"] = policy_path
+        _WORKER["policy_key"] = key
     if _WORKER.get("env_config") != env_config:
         if "env" in _WORKER:
             _WORKER["env"].close()

@@ -260,3 +260,16 @@ def test_env_args_describe_the_built_environment_without_building_one(config):
         assert args["env_kwargs"]["camera_heights"] == env.image_size
         assert {k: args["env_kwargs"][k] for k in env.env_kwargs} == env.env_kwargs
         assert args["env_kwargs"]["horizon"] == env.spec.horizon
+
+
+def test_rendering_then_training_in_one_process_does_not_crash():
+    """Mesa's LLVM (software rendering) and triton's LLVM used to segfault the process together."""
+    import subprocess
+    import sys
+
+    code = ("import fgbench.envs as E, torch\n"
+            "with E.make_env('lift', 'in_domain', 'image') as env: env.reset(0)\n"
+            "m = torch.nn.Linear(3, 3); opt = torch.optim.Adam(m.parameters())\n"
+            "m(torch.randn(2, 3)).sum().backward(); opt.step(); print('trained')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "trained" in done.stdout, done.stderr[-2000:]
