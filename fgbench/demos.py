@@ -3,12 +3,18 @@
 Episodes are seeded (seed = index of the attempt); only successes are kept, and each demo ends a
 few steps after its first success, as robomimic's do. The file records how many attempts it took,
 so the expert's success rate travels with its data.
+
+Noise injection (DART, Laskey et al. 2017), `DemoConfig.action_noise`: the arm receives the
+expert's action plus seeded Gaussian noise on its pose dims (the gripper dim is left alone), while
+the demo records the expert's clean action, so the demos visit states slightly off the expert's
+path and label them with the expert's correction. The default `None` means the task's own default
+(`[demos] action_noise` in its task file, 0 when absent).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +40,37 @@ class DemoConfig:
     max_attempts_factor: int = 3  # give up after n * factor attempts
     valid_fraction: float = 0.1
     split_seed: int = 0
+    # std of the Gaussian noise added to the executed arm-pose action dims (the recorded action stays
+    # the expert's); None = the task file's `[demos] action_noise`, else 0
+    action_noise: float | None = None
+
+    def resolved(self) -> "DemoConfig":
+        """The same config with `action_noise` taken from the task file where it is None."""
+        if self.action_noise is not None:
+            return self
+        return replace(self, action_noise=float(get_task(self.task).demos.get("action_noise", 0.0)))
+
+    def hashed(self) -> dict:
+        """What the cache key and the file record: the resolved config, with fields added after the
+        first cached demos left out while they hold their no-op value (so those demos keep their keys)."""
+        d = asdict(self.resolved())
+        for name, noop in _ADDED_FIELDS.items():
+            if d[name] == noop:
+                del d[name]
+        return d
+
+
+# Fields added to DemoConfig after demos were first cached, with their no-op values.
+_ADDED_FIELDS = {"action_noise": 0.0}
+
+# The gripper dim of each 7-d OSC_POSE arm action gets no noise (a flicker of the fingers would
+# drop the object rather than teach a recovery).
+ARM_DIMS = 7
+
+
+def noise_mask(action_dim: int) -> np.ndarray:
+    """True for the pose dims (per arm: 3 position, 3 rotation), False for each arm's gripper dim."""
+    return np.arange(action_dim) % ARM_DIMS != ARM_DIMS - 1
 
 
 _ENVS: dict[EnvConfig, TaskEnv] = {}
@@ -45,13 +82,18 @@ def _worker_env(config: EnvConfig) -> TaskEnv:
     return _ENVS[config]
 
 
-def run_expert_episode(job: tuple[EnvConfig, int]) -> tuple[int, Episode | None, float]:
-    """One seeded expert episode; returns (seed, episode if it succeeded else None, seconds)."""
-    config, seed = job
+def run_expert_episode(job: tuple) -> tuple[int, Episode | None, float]:
+    """One seeded expert episode, job = (env config, seed[, action noise std]); returns (seed,
+    episode if it succeeded else None, seconds). With noise, the executed action is the expert's
+    plus seeded Gaussian noise on the pose dims, and the recorded action is the expert's own."""
+    config, seed, *rest = job
+    noise = float(rest[0]) if rest else 0.0
     start = time.perf_counter()
     env = _worker_env(config)
     obs = env.reset(seed)
     expert = get_expert(config.task)(env.env)
+    noise_rng = np.random.default_rng([seed, 2])  # independent of the env's rng and the rollouts' noise
+    mask = noise_mask(env.action_dim)
     keys = list(obs)
     record = {k: [] for k in keys}
     actions, rewards, states, nexts = [], [], [], {k: [] for k in keys}
@@ -61,7 +103,10 @@ def run_expert_episode(job: tuple[EnvConfig, int]) -> tuple[int, Episode | None,
         for k in keys:
             record[k].append(obs[k])
         action = np.clip(expert(env.raw_obs), -1.0, 1.0)
-        obs, reward, success = env.step(action)
+        executed = action
+        if noise > 0:
+            executed = np.clip(action + mask * noise_rng.normal(0.0, noise, action.shape), -1.0, 1.0)
+        obs, reward, success = env.step(executed)
         for k in keys:
             nexts[k].append(obs[k])
         actions.append(action)
@@ -89,7 +134,8 @@ def run_expert_episode(job: tuple[EnvConfig, int]) -> tuple[int, Episode | None,
 
 
 def demo_path(config: DemoConfig) -> Path:
-    return cache.artifact_path("demos", f"{config.task}-{config.modality}", config, _expert_version(config.task))
+    return cache.artifact_path("demos", f"{config.task}-{config.modality}", config.hashed(),
+                               _expert_version(config.task))
 
 
 def _expert_version(task: str) -> str:
@@ -108,6 +154,7 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
     spec.variant(config.variant)
     spec.modality(config.modality)
     get_expert(config.task)  # clear error if the task has no expert
+    config = config.resolved()
     path = Path(out) if out else demo_path(config)
     if path.exists() and not force:
         return path, dict(read_stats(path))
@@ -121,7 +168,8 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
         # attempt a batch sized by the success rate so far
         rate = len(kept) / attempts if attempts else 1.0
         batch = min(max_attempts - attempts, max(2, int(np.ceil((config.n - len(kept)) / max(rate, 0.2)))))
-        jobs = [(env_config, s) for s in range(next_seed, next_seed + batch)]
+        jobs = [(env_config, s, config.action_noise) if config.action_noise else (env_config, s)
+                for s in range(next_seed, next_seed + batch)]
         next_seed += batch
         for seed, episode, sec in run_parallel(run_expert_episode, jobs, workers=workers,
                                                description=f"demos {config.task}/{config.modality}"):
@@ -140,7 +188,7 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
     with TaskEnv(env_config) as env:
         env_args = env.env_args()
     stats = {"expert_attempts": attempts, "expert_successes": len(kept), "expert_seconds": round(seconds, 2)}
-    write_dataset(path, kept, env_args, masks=masks, attrs={**stats, "config": config.__dict__})
+    write_dataset(path, kept, env_args, masks=masks, attrs={**stats, "config": config.hashed()})
     return path, stats
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from fgbench import cache
 from fgbench.demos import DemoConfig, generate_demos, load_demos
+from fgbench.errors import SpecError
 from fgbench.policy import PolicyConfig, train_policy
 from fgbench.provenance import provenance
 from fgbench.results import results_dir, upsert_rows
@@ -20,7 +21,8 @@ from fgbench.rollout import CollectConfig, collect, load_rollouts
 from fgbench.taskspec import get_task
 
 # Training defaults per modality (low_dim measured: lift 92 %, can 94 % in-domain over 50 rollouts);
-# overridable per call and per profile.
+# a task file's [policy.<modality>] table overrides them for its task (square's does, and says why),
+# and a call or a profile overrides both.
 POLICY_DEFAULTS = {
     "low_dim": dict(steps=5000, batch_size=256),
     "image": dict(steps=3000, batch_size=64),
@@ -32,20 +34,41 @@ def policy_config(task: str, modality: str, **overrides) -> PolicyConfig:
     mod = spec.modality(modality)
     image_keys = tuple(f"{cam}_image" for cam in mod.cameras) if modality == "image" else ()
     action_dim = 7 * len(spec.robots)
-    params = {**POLICY_DEFAULTS[modality], **overrides}
+    task_params = spec.policy.get(modality, {})
+    fixed = {"task", "modality", "obs_keys", "image_keys", "action_dim", "image_size"}  # set by the task itself
+    bad = sorted(set(task_params) - (set(PolicyConfig.__dataclass_fields__) - fixed))
+    if bad:
+        raise SpecError(f"{spec.source or task}: [policy.{modality}] has unknown key(s) {bad}; allowed: "
+                        f"{sorted(set(PolicyConfig.__dataclass_fields__) - fixed)}")
+    params = {**POLICY_DEFAULTS[modality], **task_params, **overrides}
     return PolicyConfig(task=task, modality=modality, obs_keys=tuple(mod.obs_keys), image_keys=image_keys,
                         action_dim=action_dim, image_size=mod.image_size, **params)
 
 
-def ensure_demos(task: str, modality: str, n: int, workers: int | None = None, force: bool = False) -> Path:
+DEFAULT_DEMOS = 50
+
+
+def default_demos(task: str) -> int:
+    """How many demos a policy of `task` trains on when the caller does not say: the task file's
+    `[demos] n`, else DEFAULT_DEMOS."""
+    return int(get_task(task).demos.get("n", DEFAULT_DEMOS))
+
+
+def ensure_demos(task: str, modality: str, n: int | None = None, workers: int | None = None,
+                 force: bool = False) -> Path:
+    """The demos file (generated if not cached); n=None: the task's default_demos. DemoConfig's
+    action_noise=None takes the task file's `[demos] action_noise`."""
+    n = default_demos(task) if n is None else n
     path, _ = generate_demos(DemoConfig(task, modality=modality, n=n), workers=workers, force=force)
     return path
 
 
-def ensure_policy(task: str, modality: str, n_demos: int = 50, workers: int | None = None, force: bool = False,
-                  log=None, **overrides) -> Path:
-    """Train (or find) the BC policy for (task, modality) on `n_demos` expert demos."""
+def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers: int | None = None,
+                  force: bool = False, log=None, **overrides) -> Path:
+    """Train (or find) the BC policy for (task, modality) on `n_demos` expert demos (None: the
+    task's default_demos)."""
     config = policy_config(task, modality, **overrides)
+    n_demos = default_demos(task) if n_demos is None else n_demos
     demos = ensure_demos(task, modality, n_demos, workers=workers)
     path = cache.artifact_path("policies", f"{task}-{modality}", config, cache.file_hash(demos), suffix=".pt")
     if path.exists() and not force:

@@ -217,6 +217,8 @@ class TaskSpec:
     disturbances: dict[str, DisturbanceSpec] = field(default_factory=dict)
     frame_camera: str = "agentview"  # the camera whose frames image-based detectors see
     source: str = ""
+    demos: dict = field(default_factory=dict)  # [demos]: this task's demo count (n) and action_noise
+    policy: dict = field(default_factory=dict)  # [policy.<modality>]: PolicyConfig defaults of this task
 
     def disturbance(self, name: str) -> DisturbanceSpec:
         try:
@@ -257,7 +259,7 @@ class TaskSpec:
     def parse(cls, table: dict, source: str = "") -> "TaskSpec":
         where = source or "task file"
         allowed = {"name", "env_name", "robots", "horizon", "description", "env_kwargs", "modalities", "variants",
-                   "disturbances", "frame_camera"}
+                   "disturbances", "frame_camera", "demos", "policy"}
         _check_keys(where, table, allowed, {"name", "env_name", "robots", "horizon", "modalities", "variants"})
         name = str(table["name"])
         horizon = table["horizon"]
@@ -302,6 +304,21 @@ class TaskSpec:
                 parts.append(variants[part])
             variants[var_name] = VariantSpec.compose(vwhere, var_name, parts, str(var.get("description", "")))
 
+        demos = dict(table.get("demos", {}))
+        _check_keys(f"{where}.demos", demos, {"action_noise", "n"})
+        if not isinstance(demos.get("action_noise", 0.0), (int, float)) or demos.get("action_noise", 0.0) < 0:
+            raise SpecError(f"{where}.demos.action_noise must be a number >= 0, got {demos['action_noise']!r}")
+        if not isinstance(demos.get("n", 1), int) or demos.get("n", 1) < 1:
+            raise SpecError(f"{where}.demos.n must be a positive integer, got {demos['n']!r}")
+        policy = {}
+        for mod_name, overrides in table.get("policy", {}).items():
+            if mod_name not in modalities:
+                raise SpecError(f"{where}.policy: {mod_name!r} is not a modality of this task; known: {list(modalities)}")
+            if not isinstance(overrides, dict):
+                raise SpecError(f"{where}.policy.{mod_name} must be a table of PolicyConfig fields")
+            # the keys are checked against PolicyConfig by pipeline.policy_config (no torch import here)
+            policy[mod_name] = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+
         disturbances = {
             d_name: DisturbanceSpec.parse(f"{where}.disturbances.{d_name}", d_name, d)
             for d_name, d in table.get("disturbances", {}).items()
@@ -318,6 +335,8 @@ class TaskSpec:
             disturbances=disturbances,
             frame_camera=str(table.get("frame_camera", "agentview")),
             source=source,
+            demos=demos,
+            policy=policy,
         )
 
 

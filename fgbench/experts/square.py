@@ -1,5 +1,14 @@
 """Square (and the round nut of its OoD variant): grasp the nut by its handle, align it over the
-peg with its yaw at a multiple of 90 deg, lower, release above the peg, move away."""
+peg with its yaw at a multiple of 90 deg, lower, release above the peg, move away.
+
+Up to the lift (stages 1-4), a stage whose exit condition holds hands over at once: the step
+that meets it already gets the next stage's action. Returning the old stage's action there labels
+one state (fingers open at the handle) "keep descending, open" in one demo step and "close" in
+the next; a policy cloned from such demos parked at the handle with open fingers (measured: 8 of
+12 traced failures never lifted the nut). From the carry on (stages 5-7) the old stage still acts
+on its exit step: handing over there too releases the nut up to 5 mm higher, where it catches on
+the peg's top (measured: the expert fell from 9/12 to 6/12 on the first seeds).
+"""
 
 from __future__ import annotations
 
@@ -32,21 +41,25 @@ class NutAssemblyExpert(Expert):
             target = handle + [0, 0, 0.06]
             if np.linalg.norm(target - eef) < 0.01 or self.stage_steps > 60:
                 self.next_stage()
-            return self.move(eef, quat, target, self.grasp_rot, GRIPPER_OPEN)
+            else:
+                return self.move(eef, quat, target, self.grasp_rot, GRIPPER_OPEN)
         if self.stage == 2:  # descend onto it
             target = handle + [0, 0, 0.0]
             if abs(target[2] - eef[2]) < 0.006 or self.stage_steps > 40:
                 self.next_stage()
-            return self.move(eef, quat, target, self.grasp_rot, GRIPPER_OPEN)
+            else:
+                return self.move(eef, quat, target, self.grasp_rot, GRIPPER_OPEN)
         if self.stage == 3:  # close
             if self.stage_steps >= 10:
                 self.next_stage()
-            return self.move(eef, quat, eef, self.grasp_rot, GRIPPER_CLOSED)
+            else:
+                return self.move(eef, quat, eef, self.grasp_rot, GRIPPER_CLOSED)
         if self.stage == 4:  # lift
             target = np.array([eef[0], eef[1], self.CARRY_Z])
             if abs(eef[2] - self.CARRY_Z) < 0.02 or self.stage_steps > 40:
                 self.next_stage()
-            return self.move(eef, quat, target, T.quat2mat(quat), GRIPPER_CLOSED)
+            else:
+                return self.move(eef, quat, target, T.quat2mat(quat), GRIPPER_CLOSED)
         # square peg/nut: yaw to the nearest multiple of 90 deg (the round nut does not care)
         yaw = yaw_of(nut_quat)
         nut_rot_target = rot_z(yaw - wrap_to(yaw, np.pi / 2)) @ rot_z(-yaw) @ nut_rot

@@ -1,0 +1,171 @@
+"""Noise-injected (DART) demos, per-task demo/policy defaults, and the cache keys they must not move."""
+
+import textwrap
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+
+from fgbench import cache, demos
+from fgbench.demos import DemoConfig, demo_path, noise_mask, run_expert_episode
+from fgbench.envs import EnvConfig, TaskEnv
+from fgbench.errors import SpecError
+from fgbench.pipeline import DEFAULT_DEMOS, default_demos, policy_config
+from fgbench.taskspec import load_task_file
+
+# Hashes of the default configs at the commit before `action_noise` and the task files' [demos] /
+# [policy] tables existed (2b28306). The lift and can demos, policies and rollouts already cached
+# are keyed by them; the policy ones are also in results/policies.csv (policy_config_hash).
+DEMO_CONFIG_HASHES = {"lift": "13331d4f84df69fc", "can": "df6618ec5aa8ec0c"}
+POLICY_CONFIG_HASHES = {"lift": "23cc7c19b5f00129", "can": "8ecd603ecde3bf72"}
+
+
+@pytest.mark.parametrize("task", ["lift", "can"])
+def test_default_cache_keys_are_unchanged(task):
+    config = DemoConfig(task)
+    assert cache.config_hash(config.hashed()) == DEMO_CONFIG_HASHES[task]
+    assert cache.config_hash(DemoConfig(task, action_noise=0.0).hashed()) == DEMO_CONFIG_HASHES[task]
+    # the demo path hashes exactly what it hashed before: the old fields, then the expert's version
+    old_fields = {k: v for k, v in asdict(config).items() if k != "action_noise"}
+    assert demo_path(config) == cache.artifact_path("demos", f"{task}-low_dim", old_fields,
+                                                    demos._expert_version(task))
+    assert cache.config_hash(policy_config(task, "low_dim")) == POLICY_CONFIG_HASHES[task]
+
+
+def test_noise_is_part_of_the_key_when_it_is_on():
+    base = demo_path(DemoConfig("lift"))
+    assert demo_path(DemoConfig("lift", action_noise=0.1)) != base
+    assert demo_path(DemoConfig("lift", action_noise=0.1)) != demo_path(DemoConfig("lift", action_noise=0.2))
+
+
+def test_none_takes_the_task_files_default(tmp_path, fresh_task_registry):
+    path = tmp_path / "noisy_lift.toml"
+    path.write_text(textwrap.dedent("""
+        name = "noisy_lift"
+        env_name = "Lift"
+        robots = ["Panda"]
+        horizon = 50
+        [modalities.low_dim]
+        obs_keys = ["robot0_eef_pos", "object"]
+        [variants.in_domain]
+        [demos]
+        action_noise = 0.2
+        n = 7
+        [policy.low_dim]
+        steps = 123
+        encoder_sizes = [64, 64]
+    """))
+    load_task_file(path)
+    assert DemoConfig("noisy_lift").resolved().action_noise == 0.2
+    assert DemoConfig("noisy_lift", action_noise=0.0).resolved().action_noise == 0.0
+    assert DemoConfig("noisy_lift").hashed()["action_noise"] == 0.2
+    assert DemoConfig("noisy_lift").hashed() == DemoConfig("noisy_lift", action_noise=0.2).hashed()
+    config = policy_config("noisy_lift", "low_dim")
+    assert config.steps == 123 and config.encoder_sizes == (64, 64)
+    assert policy_config("noisy_lift", "low_dim", steps=7).steps == 7  # a call still overrides the task
+    assert DemoConfig("lift").resolved().action_noise == 0.0  # no [demos] table: no noise
+    assert default_demos("noisy_lift") == 7 and default_demos("lift") == DEFAULT_DEMOS == 50
+
+
+@pytest.mark.parametrize("extra, message", [
+    ("[demos]\nnoise = 0.1", "unknown key"),
+    ("[demos]\naction_noise = -0.1", ">= 0"),
+    ("[demos]\nn = 0", "positive integer"),
+    ("[policy.image]\nsteps = 3", "not a modality of this task"),
+])
+def test_malformed_demo_and_policy_tables(tmp_path, extra, message, fresh_task_registry):
+    path = tmp_path / "bad.toml"
+    path.write_text(textwrap.dedent("""
+        name = "bad"
+        env_name = "Lift"
+        robots = ["Panda"]
+        horizon = 50
+        [modalities.low_dim]
+        obs_keys = ["robot0_eef_pos"]
+        [variants.in_domain]
+    """) + extra + "\n")
+    with pytest.raises(SpecError, match=message):
+        load_task_file(path)
+
+
+def test_unknown_policy_keys_are_rejected_by_policy_config(tmp_path, fresh_task_registry):
+    path = tmp_path / "bad_policy.toml"
+    path.write_text(textwrap.dedent("""
+        name = "bad_policy"
+        env_name = "Lift"
+        robots = ["Panda"]
+        horizon = 50
+        [modalities.low_dim]
+        obs_keys = ["robot0_eef_pos"]
+        [variants.in_domain]
+        [policy.low_dim]
+        layers = 3
+    """))
+    load_task_file(path)
+    with pytest.raises(SpecError, match=r"\[policy.low_dim\] has unknown key\(s\) \['layers'\]"):
+        policy_config("bad_policy", "low_dim")
+
+
+def test_square_defaults_come_from_its_task_file():
+    from fgbench.taskspec import get_task
+
+    spec = get_task("square")
+    assert default_demos("square") == spec.demos["n"]
+    assert DemoConfig("square").resolved().action_noise == spec.demos["action_noise"] > 0
+    assert policy_config("square", "low_dim").steps == spec.policy["low_dim"]["steps"]
+
+
+def test_noise_mask_leaves_each_grippers_dim_alone():
+    assert noise_mask(7).tolist() == [True] * 6 + [False]
+    assert noise_mask(14).tolist() == ([True] * 6 + [False]) * 2
+
+
+SEED = demos.DEMO_SEED_OFFSET
+
+
+def test_noisy_demo_records_the_experts_clean_action(monkeypatch):
+    """The arm executes expert + noise (seeded by the episode's seed), the demo records the expert."""
+    clean, executed = [], []
+    real_expert, real_step = demos.get_expert, TaskEnv.step
+
+    def logging_expert(task):
+        cls = real_expert(task)
+
+        def make(env):
+            expert = cls(env)
+
+            def act(obs):
+                a = expert(obs)
+                clean.append(np.clip(a, -1.0, 1.0))
+                return a
+            return act
+        return make
+
+    def logging_step(self, action):
+        executed.append(np.asarray(action).copy())
+        return real_step(self, action)
+
+    monkeypatch.setattr(demos, "get_expert", logging_expert)
+    monkeypatch.setattr(TaskEnv, "step", logging_step)
+    sigma = 0.1
+    seed, episode, _ = run_expert_episode((EnvConfig("lift"), SEED, sigma))
+    assert episode is not None, "the lift expert should succeed on this seed even with a little noise"
+    n = len(episode.actions)
+    np.testing.assert_array_equal(episode.actions, np.stack(clean[:n]))
+    rng = np.random.default_rng([SEED, 2])
+    expected = np.stack([np.clip(a + noise_mask(7) * rng.normal(0.0, sigma, 7), -1.0, 1.0) for a in clean[:n]])
+    np.testing.assert_allclose(np.stack(executed[:n]), expected)
+    assert not np.allclose(episode.actions[:, :6], expected[:, :6])  # the arm really got noise
+    np.testing.assert_array_equal(expected[:, 6], episode.actions[:, 6])  # the gripper never does
+
+
+def test_noisy_demos_are_deterministic_and_differ_from_clean_ones():
+    job = (EnvConfig("lift"), SEED + 1)
+    _, a, _ = run_expert_episode((*job, 0.1))
+    _, b, _ = run_expert_episode((*job, 0.1))
+    _, clean, _ = run_expert_episode(job)
+    assert a is not None and b is not None and clean is not None
+    np.testing.assert_array_equal(a.actions, b.actions)
+    for key in a.obs:
+        np.testing.assert_array_equal(a.obs[key], b.obs[key])
+    assert len(a.actions) != len(clean.actions) or not np.allclose(a.obs["robot0_eef_pos"], clean.obs["robot0_eef_pos"])
