@@ -153,7 +153,8 @@ def demos(
     ctx: typer.Context,
     task: Optional[str] = typer.Option(None, "--task", "-t", help="Task to generate demos for."),
     modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
-    n: int = typer.Option(50, "--n", help="Number of successful demos to keep."),
+    n: Optional[int] = typer.Option(None, "--n", help="Number of successful demos to keep "
+                                    "(default: the task file's [demos] n, else 50)."),
     out: Optional[Path] = typer.Option(None, help="Write here instead of the cache."),
     workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
     force: bool = typer.Option(False, help="Regenerate even if cached."),
@@ -165,7 +166,9 @@ def demos(
         err_console.print("error: give --task (one of: " + ", ".join(_task_names()) + ") or a subcommand")
         raise typer.Exit(2)
     from fgbench.demos import DemoConfig, generate_demos
+    from fgbench.pipeline import default_demos
 
+    n = _guard(default_demos, task) if n is None else n
     path, stats = _guard(generate_demos, DemoConfig(task, modality=modality, n=n), workers=workers, out=out,
                          force=force)
     console.print(f"{path}  ({stats})", highlight=False)
@@ -208,7 +211,8 @@ def _task_names() -> list[str]:
 def train_policy(
     task: str = typer.Option(..., "--task", "-t", help="Task."),
     modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
-    demos: int = typer.Option(50, help="Expert demos to train on (generated if not cached)."),
+    demos: Optional[int] = typer.Option(None, help="Expert demos to train on (generated if not cached; "
+                                        "default: the task file's [demos] n, else 50)."),
     steps: Optional[int] = typer.Option(None, help="Gradient steps (default per modality)."),
     evaluate: int = typer.Option(50, "--eval", help="Seeded rollouts per variant for evaluation (0 = skip)."),
     variant: Optional[List[str]] = typer.Option(None, "--variant", "-v", help="Variants to evaluate (default: all)."),

@@ -18,7 +18,7 @@ class Profile:
     image_tasks: tuple[str, ...] = ()
     detectors: tuple[str, ...] = ("failguard", "mahalanobis", "knn", "episode_length", "random")
     detector_seeds: int = 3
-    demos: int = 50  # expert demos per policy
+    demos: int | None = None  # expert demos per policy (None: each task's own, tasks/<task>.toml [demos] n, else 50)
     train_rollouts: int = 50  # in-domain rollouts; detectors train on their successes
     calib_rollouts: int = 40  # in-domain rollouts; their successes calibrate the threshold
     test_rollouts: int = 30  # per condition
