@@ -301,8 +301,45 @@ def _provenance(frames: dict[str, pd.DataFrame]) -> list[str]:
             out.append(f"- `{d.get('command', '?')}` at commit `{d.get('git_commit', '?')}` ({versions})")
         if "created" in df:
             out.append(f"- written {df.created.min()} … {df.created.max()}")
+        policies = _policies_used(df)
+        if policies:
+            out.append("- policy checkpoints (file hash): " + "; ".join(
+                f"{task}/{modality} `{'`, `'.join(sorted(hashes))}`" for (task, modality), hashes in sorted(policies.items())))
         out.append("")
     return out
+
+
+def _policies_used(df: pd.DataFrame) -> dict[tuple[str, str], set[str]]:
+    """(task, modality) -> hashes of the policy checkpoints whose rollouts the rows were computed on."""
+    import json
+
+    if "rollout_files" not in df or "task" not in df or "modality" not in df:
+        return {}
+    out: dict[tuple[str, str], set[str]] = {}
+    for (task, modality, files), _ in df.groupby(["task", "modality", "rollout_files"], dropna=True):
+        try:
+            policy = json.loads(files).get("policy")
+        except (TypeError, ValueError, AttributeError):
+            continue
+        if policy:
+            out.setdefault((task, modality), set()).add(policy)
+    return out
+
+
+def _policy_mismatches(frames: dict[str, pd.DataFrame]) -> list[str]:
+    """A warning for every cell whose tables were computed on different policy checkpoints: the
+    tables of such a cell describe different robots' behaviour and do not compare."""
+    used: dict[tuple[str, str], dict[str, set[str]]] = {}
+    for name, df in frames.items():
+        for cell, hashes in _policies_used(df).items():
+            used.setdefault(cell, {})[name] = hashes
+    out = []
+    for (task, modality), by_table in sorted(used.items()):
+        if len(set().union(*by_table.values())) > 1:
+            detail = "; ".join(f"`{n}` {', '.join(sorted(h))}" for n, h in by_table.items())
+            out.append(f"> **Note:** the {task}/{modality} tables come from different policy checkpoints ({detail}); "
+                       "rerun the older tables (`fgbench run --all`) before comparing them.")
+    return out + ([""] if out else [])
 
 
 def build(results: Path, profile: str) -> str:
@@ -323,6 +360,7 @@ def build(results: Path, profile: str) -> str:
         "excluded) in a pool with at least 20 failures and 20 successes. The paper's values are context: it used "
         "robomimic's human demonstrations and other policies.", "",
     ]
+    lines += _policy_mismatches(frames)
     lines += _detection_section(frames["detection"], ref)
     if "ablation" in frames:
         lines += _ablation_section(frames["ablation"], ref)

@@ -100,3 +100,15 @@ def test_paper_reference_covers_every_task_and_modality():
         assert set(ref["detection"][modality]) == {"lift", "can", "square", "tool_hang", "transport"}
         for values in ref["detection"][modality].values():
             assert set(values) == {"failguard", "deep_svdd", "lstm_ed", "simplenet", "anomalyclip", "saa_plus"}
+
+
+def test_tables_of_one_cell_from_different_policies_are_flagged(tmp_path):
+    files = lambda policy: json.dumps({"train": "t1", "policy": policy})  # noqa: E731
+    _write(tmp_path, [{**r, "rollout_files": files("aaaa")} for r in _rows("failguard", 0, 0.8)])
+    text = lb.build(tmp_path, "t")
+    assert "different policy checkpoints" not in text and "lift/low_dim `aaaa`" in text
+    timing = [{**r, "rollout_files": files("bbbb"), "case": "shift"} for r in _rows("failguard", 0, 0.7)]
+    upsert_rows(tmp_path / "t" / "timing.csv", timing, key=["task", "modality", "detector", "seed", "pool", "metric"])
+    text = lb.build(tmp_path, "t")
+    assert "the lift/low_dim tables come from different policy checkpoints" in text
+    assert "`detection` aaaa" in text and "`timing` bbbb" in text
