@@ -293,8 +293,8 @@ def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profil
                     force: bool = False, log=print) -> list[dict]:
     """`evaluate`, cached by rollout files, detector config, alpha and code version."""
     key = cache.artifact_path("detections", f"{task}-{modality}-{detector}-s{seed}", sets.files,
-                              profile.detector_config.get(detector, {}), profile.alpha, code_version(detector),
-                              suffix=".json")
+                              profile.detector_config.get(detector, {}), profile.alpha, profile.warmup_steps,
+                              code_version(detector), suffix=".json")
     if key.exists() and not force:
         return json.loads(key.read_text())
     log(f"{task}/{modality}: {detector} seed {seed}")
