@@ -35,6 +35,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, replace
 from typing import Sequence
@@ -311,6 +312,7 @@ class FailGuard(Detector):
         net.load_state_dict(best_state)
         net.eval()
         self.net = net
+        self._online = None  # traced again from the new weights at the next reset()
         if not cfg.use_bce:  # score by distance to the success prototype (the head was never trained)
             with torch.no_grad():
                 x, last, *_ = pos_train.sample(1024, np.random.default_rng(self.seed + 2))
@@ -354,12 +356,35 @@ class FailGuard(Detector):
         if self.net is None:
             raise FgbenchError("failguard is not fitted: call fit() before scoring")
         self._window: deque = deque(maxlen=self.cfg.window)
+        if getattr(self, "_online", None) is None:
+            self._online = self._trace_online()
+
+    def _trace_online(self):
+        """The net over one full window, traced once with TorchScript for the control loop: at batch
+        1 the eager module's per-op Python dispatch, not arithmetic, is most of a step (traced:
+        ~1/3 of the time, identical outputs; measured by benchmarks/test_detector_latency.py).
+        A window shorter than W is right-padded, which the causal mask keeps from leaking."""
+        net = self.net.eval()
+        example = (torch.zeros(1, self.cfg.window, net.input_map.in_features), torch.tensor([0]))
+        try:
+            with warnings.catch_warnings(), torch.no_grad():
+                warnings.simplefilter("ignore")  # torch.jit is deprecated in favour of torch.compile,
+                return torch.jit.trace(net, example)  # which needs a compiler toolchain here
+        except Exception:  # a torch without TorchScript: the eager module computes the same
+            return net
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_online", None)  # a traced function does not pickle; reset() traces it again
+        return state
 
     @torch.no_grad()
     def step(self, frame: Frame) -> float:
         self._window.append(self._standardise(np.asarray(frame.features, dtype=np.float64)))
-        x = torch.as_tensor(np.stack(self._window))[None]
-        e, logit = self.net(x, torch.tensor([len(self._window) - 1]))
+        n = len(self._window)
+        x = torch.zeros(1, self.cfg.window, len(self.mean))
+        x[0, :n] = torch.from_numpy(np.stack(self._window))
+        e, logit = self._online(x, torch.tensor([n - 1]))
         return float(self._score_embeddings(e, logit)[0])
 
     @torch.no_grad()

@@ -1,7 +1,9 @@
 """Demonstrations from the scripted experts, written as robomimic-layout HDF5.
 
-Episodes are seeded (seed = index of the attempt); only successes are kept, and each demo ends a
-few steps after its first success, as robomimic's do. The file records how many attempts it took,
+Episodes are seeded (seed = index of the attempt); only successes are kept, and each demo ends
+`post_success_steps` after its first success: a few (5), as robomimic's do, unless the task file
+asks for more. Rollouts run to a fixed horizon, so a policy whose demos stop right after success
+has never seen what to do next; a task whose expert then holds still (lift) records that hold. The file records how many attempts it took,
 so the expert's success rate travels with its data.
 
 Noise injection (DART, Laskey et al. 2017), `DemoConfig.action_noise`: the arm receives the
@@ -43,12 +45,19 @@ class DemoConfig:
     # std of the Gaussian noise added to the executed arm-pose action dims (the recorded action stays
     # the expert's); None = the task file's `[demos] action_noise`, else 0
     action_noise: float | None = None
+    # steps recorded after the first success; None = the task file's `[demos] post_success_steps`,
+    # else POST_SUCCESS_STEPS
+    post_success_steps: int | None = None
 
     def resolved(self) -> "DemoConfig":
-        """The same config with `action_noise` taken from the task file where it is None."""
-        if self.action_noise is not None:
-            return self
-        return replace(self, action_noise=float(get_task(self.task).demos.get("action_noise", 0.0)))
+        """The same config with `action_noise` and `post_success_steps` taken from the task file
+        where they are None."""
+        task_demos = get_task(self.task).demos
+        if self.action_noise is None:
+            self = replace(self, action_noise=float(task_demos.get("action_noise", 0.0)))
+        if self.post_success_steps is None:
+            self = replace(self, post_success_steps=int(task_demos.get("post_success_steps", POST_SUCCESS_STEPS)))
+        return self
 
     def hashed(self) -> dict:
         """What the cache key and the file record: the resolved config, with fields added after the
@@ -61,7 +70,7 @@ class DemoConfig:
 
 
 # Fields added to DemoConfig after demos were first cached, with their no-op values.
-_ADDED_FIELDS = {"action_noise": 0.0}
+_ADDED_FIELDS = {"action_noise": 0.0, "post_success_steps": POST_SUCCESS_STEPS}
 
 # The gripper dim of each 7-d OSC_POSE arm action gets no noise (a flicker of the fingers would
 # drop the object rather than teach a recovery).
@@ -83,11 +92,12 @@ def _worker_env(config: EnvConfig) -> TaskEnv:
 
 
 def run_expert_episode(job: tuple) -> tuple[int, Episode | None, float]:
-    """One seeded expert episode, job = (env config, seed[, action noise std]); returns (seed,
-    episode if it succeeded else None, seconds). With noise, the executed action is the expert's
-    plus seeded Gaussian noise on the pose dims, and the recorded action is the expert's own."""
+    """One seeded expert episode, job = (env config, seed[, action noise std[, post-success steps]]);
+    returns (seed, episode if it succeeded else None, seconds). With noise, the executed action is
+    the expert's plus seeded Gaussian noise on the pose dims, and the recorded action is the expert's own."""
     config, seed, *rest = job
     noise = float(rest[0]) if rest else 0.0
+    post_success_steps = int(rest[1]) if len(rest) > 1 else POST_SUCCESS_STEPS
     start = time.perf_counter()
     env = _worker_env(config)
     obs = env.reset(seed)
@@ -113,7 +123,7 @@ def run_expert_episode(job: tuple) -> tuple[int, Episode | None, float]:
         rewards.append(reward)
         if success and first_success is None:
             first_success = t
-        if first_success is not None and t >= first_success + POST_SUCCESS_STEPS:
+        if first_success is not None and t >= first_success + post_success_steps:
             break
     seconds = time.perf_counter() - start
     if first_success is None:
@@ -168,7 +178,7 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
         # attempt a batch sized by the success rate so far
         rate = len(kept) / attempts if attempts else 1.0
         batch = min(max_attempts - attempts, max(2, int(np.ceil((config.n - len(kept)) / max(rate, 0.2)))))
-        jobs = [(env_config, s, config.action_noise) if config.action_noise else (env_config, s)
+        jobs = [(env_config, s, config.action_noise, config.post_success_steps)
                 for s in range(next_seed, next_seed + batch)]
         next_seed += batch
         for seed, episode, sec in run_parallel(run_expert_episode, jobs, workers=workers,

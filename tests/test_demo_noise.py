@@ -14,22 +14,50 @@ from fgbench.pipeline import DEFAULT_DEMOS, default_demos, policy_config
 from fgbench.taskspec import load_task_file
 
 # Hashes of the default configs at the commit before `action_noise` and the task files' [demos] /
-# [policy] tables existed (2b28306). The lift and can demos, policies and rollouts already cached
-# are keyed by them; the policy ones are also in results/policies.csv (policy_config_hash).
-DEMO_CONFIG_HASHES = {"lift": "13331d4f84df69fc", "can": "df6618ec5aa8ec0c"}
+# [policy] tables existed (2b28306). The can demos, policies and rollouts already cached are keyed
+# by them; the policy ones are also in results/policies.csv (policy_config_hash). Lift's demo key
+# moved on purpose when its expert learnt to hold the cube (tasks/lift.toml, post_success_steps).
+DEMO_CONFIG_HASHES = {"can": "df6618ec5aa8ec0c"}
 POLICY_CONFIG_HASHES = {"lift": "23cc7c19b5f00129", "can": "8ecd603ecde3bf72"}
 
 
-@pytest.mark.parametrize("task", ["lift", "can"])
+@pytest.mark.parametrize("task", ["can"])
 def test_default_cache_keys_are_unchanged(task):
     config = DemoConfig(task)
     assert cache.config_hash(config.hashed()) == DEMO_CONFIG_HASHES[task]
     assert cache.config_hash(DemoConfig(task, action_noise=0.0).hashed()) == DEMO_CONFIG_HASHES[task]
+    assert cache.config_hash(DemoConfig(task, post_success_steps=demos.POST_SUCCESS_STEPS).hashed()) \
+        == DEMO_CONFIG_HASHES[task]
     # the demo path hashes exactly what it hashed before: the old fields, then the expert's version
-    old_fields = {k: v for k, v in asdict(config).items() if k != "action_noise"}
+    old_fields = {k: v for k, v in asdict(config).items() if k not in ("action_noise", "post_success_steps")}
     assert demo_path(config) == cache.artifact_path("demos", f"{task}-low_dim", old_fields,
                                                     demos._expert_version(task))
     assert cache.config_hash(policy_config(task, "low_dim")) == POLICY_CONFIG_HASHES[task]
+
+
+def test_policy_config_keys_are_unchanged():
+    assert cache.config_hash(policy_config("lift", "low_dim")) == POLICY_CONFIG_HASHES["lift"]
+
+
+def test_post_success_steps_come_from_the_task_file_and_key_the_demos():
+    from fgbench.taskspec import get_task
+
+    assert DemoConfig("lift").resolved().post_success_steps == get_task("lift").demos["post_success_steps"] > 5
+    assert DemoConfig("can").resolved().post_success_steps == demos.POST_SUCCESS_STEPS  # no entry: robomimic's 5
+    assert demo_path(DemoConfig("lift", post_success_steps=5)) != demo_path(DemoConfig("lift"))
+
+
+def test_lift_demo_records_the_expert_holding_the_cube_after_success():
+    hold = 30
+    _, episode, _ = run_expert_episode((EnvConfig("lift"), SEED, 0.0, hold))
+    assert episode is not None
+    first = episode.attrs["first_success_step"]
+    assert len(episode.actions) == first + hold + 1  # stops exactly `hold` steps after success
+    cube_z = episode.next_obs["object"][:, 2]
+    eef = episode.next_obs["robot0_eef_pos"]
+    # still: the last 10 steps move the hand by under 5 mm and the cube stays above the success height
+    assert np.linalg.norm(eef[-1] - eef[-10]) < 0.005
+    assert cube_z[-1] > cube_z[0] + 0.04
 
 
 def test_noise_is_part_of_the_key_when_it_is_on():
@@ -71,6 +99,7 @@ def test_none_takes_the_task_files_default(tmp_path, fresh_task_registry):
     ("[demos]\nnoise = 0.1", "unknown key"),
     ("[demos]\naction_noise = -0.1", ">= 0"),
     ("[demos]\nn = 0", "positive integer"),
+    ("[demos]\npost_success_steps = 0", "positive integer"),
     ("[policy.image]\nsteps = 3", "not a modality of this task"),
 ])
 def test_malformed_demo_and_policy_tables(tmp_path, extra, message, fresh_task_registry):

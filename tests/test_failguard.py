@@ -82,6 +82,27 @@ def test_streaming_equals_batch_scoring(fitted):
     assert batch.shape == (25,) and np.all((batch >= 0) & (batch <= 1))
 
 
+def test_online_path_is_traced_and_survives_pickling(fitted):
+    import pickle
+
+    rollout = _rollouts(1, length=25, seed=10)[0]
+    fitted.reset()
+    assert isinstance(fitted._online, torch.jit.ScriptModule)  # the fast control-loop path is in use
+    clone = pickle.loads(pickle.dumps(fitted))
+    assert getattr(clone, "_online", None) is None  # not pickled; traced again on reset
+    clone.reset()
+    stream = np.array([clone.step(f) for f in rollout.frames_iter()])
+    # the eager module, window by window without padding: what step() computed before tracing
+    with torch.no_grad():
+        feats = torch.as_tensor(fitted._standardise(rollout.features.astype(np.float64)))
+        eager = []
+        for t in range(len(feats)):
+            window = feats[max(0, t - fitted.cfg.window + 1) : t + 1][None]
+            e, logit = fitted.net(window, torch.tensor([window.shape[1] - 1]))
+            eager.append(float(fitted._score_embeddings(e, logit)[0]))
+    np.testing.assert_allclose(stream, eager, atol=1e-5)
+
+
 def test_later_steps_do_not_change_earlier_scores(fitted):
     a = _rollouts(1, length=20, seed=3)[0]
     b = Rollout(features=a.features.copy(), success=True)

@@ -1,16 +1,17 @@
-"""Lift: grasp the cube top-down across two faces, then raise it."""
+"""Lift: grasp the cube top-down across two faces, raise it and hold it there."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from fgbench.experts import EXPERTS
-from fgbench.experts.base import GRIPPER_CLOSED, GRIPPER_OPEN, Expert, top_down_grasp, yaw_of
+from fgbench.experts.base import GRIPPER_CLOSED, GRIPPER_OPEN, Expert, servo, top_down_grasp, yaw_of
 
 
 @EXPERTS.register("lift")
 class LiftExpert(Expert):
     HOVER = 0.06  # m above the cube before descending
+    HOLD = 0.10  # m the grasped cube is raised (success needs 0.04) and then held, still
 
     def act(self, obs):
         eef, quat, cube = obs["robot0_eef_pos"], obs["robot0_eef_quat_site"], obs["cube_pos"]
@@ -31,5 +32,10 @@ class LiftExpert(Expert):
             if self.stage_steps >= 8:
                 self.next_stage()
             return self.move(eef, quat, eef, self.grasp_rot, GRIPPER_CLOSED)
-        # lift well above the 4 cm success height
-        return self.move(eef, quat, eef + [0, 0, 0.05], self.grasp_rot, GRIPPER_CLOSED)
+        # raise to a fixed height and hold: rollouts run to a fixed horizon, and demos that showed
+        # only "keep rising" taught the policy to carry the cube out of reach and drop it. P-only
+        # servo: with the integral term the loaded arm oscillated by ~5 cm about the hold point.
+        if self.stage == 4:
+            self.hold_at = eef + [0, 0, self.HOLD]
+            self.next_stage()
+        return servo(eef, quat, self.hold_at, self.grasp_rot, GRIPPER_CLOSED)
