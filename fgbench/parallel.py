@@ -22,6 +22,7 @@ with the tasks.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import multiprocessing as mp
 import os
 import socket
@@ -61,6 +62,20 @@ def single_thread() -> None:
         torch.set_num_threads(1)
     except ImportError:  # pragma: no cover
         pass
+
+
+@contextlib.contextmanager
+def one_torch_thread():
+    """Run the block on one torch thread, then restore the count: work that runs in a worker or in
+    this process (workers=1) then computes the same floats either way."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -107,6 +107,7 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     result = CliRunner().invoke(app, ["run", "--task", "lift", "--profile", "smoke", "--workers", "1"],
                                 env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
+    assert "fitting 9 detector x seed pairs" in result.output
     df = pd.read_csv(tmp_path / "results" / "smoke" / "detection.csv")
     ran = {"failguard", "deep_svdd", "lstm_ed", "simplenet", "mahalanobis", "knn", "episode_length", "random"}
     assert set(df.detector) == ran | {"anomalyclip"}
@@ -126,7 +127,18 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     assert undefined.reason.notna().all() and (undefined.reason.astype(str).str.len() > 0).all()
     # a second run reuses every cached stage and evaluation
     again = CliRunner().invoke(app, ["run", "--task", "lift", "--profile", "smoke", "--workers", "1"])
-    assert again.exit_code == 0 and "failguard seed 0" not in again.output
+    assert again.exit_code == 0 and "fitting" not in again.output
+    # refitting the torch detectors in two worker processes gives the very same numbers (one torch
+    # thread per fit wherever it runs)
+    monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results_workers2"))
+    refit = CliRunner().invoke(app, ["run", "--task", "lift", "--profile", "smoke", "--workers", "2", "--force",
+                                     "-d", "failguard", "-d", "lstm_ed"])
+    assert refit.exit_code == 0 and "fitting 2 detector x seed pairs" in refit.output, refit.output
+    df2 = pd.read_csv(tmp_path / "results_workers2" / "smoke" / "detection.csv")
+    key = ["detector", "pool", "metric"]
+    values = lambda d: d[d.metric.isin(["auroc", "auprc", "threshold"])].set_index(key).value.sort_index()  # noqa: E731
+    pd.testing.assert_series_equal(values(df2), values(df[df.detector.isin(["failguard", "lstm_ed"])]))
+    monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results"))
     # the leaderboard is regenerated from those results alone
     board = tmp_path / "leaderboard.md"
     result = CliRunner().invoke(app, ["leaderboard", "--profile", "smoke", "--out", str(board)])

@@ -29,6 +29,7 @@ from fgbench.data import Rollout
 from fgbench.detector import Detector, get_detector
 from fgbench.errors import FgbenchError
 from fgbench.hdf5io import atomic_path
+from fgbench.parallel import one_torch_thread, run_parallel
 from fgbench.pipeline import ensure_policy
 from fgbench.profile import Profile
 from fgbench.provenance import provenance
@@ -137,15 +138,18 @@ class Calibrated:
 def fit_and_calibrate(detector: str, seed: int, sets: RolloutSets, profile: Profile) -> Calibrated:
     """Fit `detector` (seed `seed`, the profile's config) on the training successes (all training
     rollouts for oracles) and set tau = the split-conformal threshold, at level `profile.alpha`, of the
-    calibration successes' max scores. The one definition of tau every protocol uses."""
+    calibration successes' max scores. The one definition of tau every protocol uses. One torch
+    thread, wherever it runs: a fit's floats then do not depend on --workers or on which protocol
+    fitted (and cached) it first."""
     cls = get_detector(detector)
     det = cls(seed=seed, **profile.detector_config.get(detector, {}))
     train = sets.train if det.needs_failures else [r for r in sets.train if r.success]
-    start = time.perf_counter()
-    det.fit(train)
-    fit_seconds = time.perf_counter() - start
     calib = [r for r in sets.calib if r.success]
-    calib_max = M.trajectory_scores([det.score(r) for r in calib])
+    with one_torch_thread():
+        start = time.perf_counter()
+        det.fit(train)
+        fit_seconds = time.perf_counter() - start
+        calib_max = M.trajectory_scores([det.score(r) for r in calib])
     tau = M.conformal_threshold(calib_max, profile.alpha)
     return Calibrated(det, tau, calib_max, fit_seconds, len(train))
 
@@ -289,12 +293,18 @@ def code_version(detector: str) -> str:
     return cache.config_hash(fit_version(detector), Path(__file__).read_text(), Path(inspect.getsourcefile(M)).read_text())
 
 
+def evaluation_path(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> Path:
+    """Where `cached_evaluate` keeps one (detector, seed)'s rows: keyed by rollout files, detector
+    config, alpha, warm-up and code version."""
+    return cache.artifact_path("detections", f"{task}-{modality}-{detector}-s{seed}", sets.files,
+                               profile.detector_config.get(detector, {}), profile.alpha, profile.warmup_steps,
+                               code_version(detector), suffix=".json")
+
+
 def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
                     force: bool = False, log=print) -> list[dict]:
-    """`evaluate`, cached by rollout files, detector config, alpha and code version."""
-    key = cache.artifact_path("detections", f"{task}-{modality}-{detector}-s{seed}", sets.files,
-                              profile.detector_config.get(detector, {}), profile.alpha, profile.warmup_steps,
-                              code_version(detector), suffix=".json")
+    """`evaluate`, cached at `evaluation_path`."""
+    key = evaluation_path(detector, seed, sets, profile, task, modality)
     if key.exists() and not force:
         return json.loads(key.read_text())
     log(f"{task}/{modality}: {detector} seed {seed}")
@@ -304,21 +314,46 @@ def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profil
     return rows
 
 
+_WORKER_SETS: dict = {}  # a worker's rollout sets, loaded once per (task, modality, profile)
+
+
+def _evaluate_job(job: tuple) -> str:
+    """One (detector, seed) in a worker process: load the (cached) rollout sets, fit, score, and
+    leave the rows at their cache path."""
+    task, modality, detector, seed, profile, force = job
+    key = (task, modality, repr(profile))
+    if key not in _WORKER_SETS:
+        _WORKER_SETS.clear()  # one cell's rollouts at a time
+        _WORKER_SETS[key] = collect_sets(task, modality, profile, workers=1)  # every file is cached by now
+    with one_torch_thread():  # also the test scores: the same floats in a worker and in this process
+        cached_evaluate(detector, seed, _WORKER_SETS[key], profile, task, modality, force=force, log=lambda _: None)
+    return detector
+
+
 def run_detection(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
                   workers: int | None = None, log=print, force: bool = False) -> Path:
-    """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV."""
+    """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV.
+
+    The (detector, seed) fits run in parallel worker processes, one thread each, like the rollouts:
+    a fit is small-batch work that one thread does nearly as fast as two, so two fits at once on
+    two cores take about half the time of two in turn."""
     spec = get_task(task)
     spec.modality(modality)
     for d in detectors:
         get_detector(d)  # fail fast on an unknown name, before any rollout
     sets = collect_sets(task, modality, profile, workers=workers)
     seeds = list(range(profile.detector_seeds)) if seeds is None else seeds
+    grid = [(d, s) for d in detectors for s in seeds]
+    todo = [(task, modality, d, s, profile, force) for d, s in grid
+            if force or not evaluation_path(d, s, sets, profile, task, modality).exists()]
+    if todo:
+        log(f"{task}/{modality}: fitting {len(todo)} detector x seed pairs")
+        run_parallel(_evaluate_job, todo, workers=workers, description=f"detectors {task}/{modality}")
     out = results_dir() / profile.name / "detection.csv"
     prov = provenance()
-    for detector in detectors:
-        for seed in seeds:
-            rows = cached_evaluate(detector, seed, sets, profile, task, modality, force=force, log=log)
-            upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
+    for detector, seed in grid:
+        rows = json.loads(evaluation_path(detector, seed, sets, profile, task, modality).read_text())
+        upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
     return out
 
 
