@@ -22,7 +22,8 @@ def test_every_ablation_scores_the_same_rollouts(tmp_path, monkeypatch, patched_
     monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results"))
     profile = PROFILES.get("smoke").with_overrides(detector_config={"failguard": TINY}, detector_seeds=1)
     names = ["full", "no_bce", "mixed_data_oracle"]
-    path = ablation.run_ablation("lift", "low_dim", profile, ablations=names, log=lambda m: None)
+    # workers=1: the synthetic sets exist in this process only (worker processes load theirs from the cache)
+    path = ablation.run_ablation("lift", "low_dim", profile, ablations=names, workers=1, log=lambda m: None)
     df = pd.read_csv(path)
     assert set(df.ablation) == set(names)
     assert df.rollout_files.nunique() == 1  # identical rollouts for every row

@@ -13,7 +13,7 @@ from pathlib import Path
 from fgbench.baselines.failguard import ABLATIONS
 from fgbench.errors import UnknownNameError
 from fgbench.profile import Profile
-from fgbench.protocols.detection import cached_evaluate, collect_sets
+from fgbench.protocols.detection import collect_sets, evaluate_grid
 from fgbench.provenance import provenance
 from fgbench.results import results_dir, upsert_rows
 from fgbench.taskspec import get_task
@@ -39,12 +39,14 @@ def run_ablation(task: str, modality: str, profile: Profile, ablations: list[str
     base = profile.detector_config.get("failguard", {})
     out = results_dir() / profile.name / "ablation.csv"
     prov = provenance()
+    jobs, names_of_jobs = [], []
     for name in names:
         config = {**base, **ABLATIONS.get(name, {})}
         variant = profile.with_overrides(detector_config={**profile.detector_config, "failguard": config})
-        for seed in seeds:
-            rows = cached_evaluate("failguard", seed, sets, variant, task, modality, force=force,
-                                   log=lambda m, name=name: log(f"{m} (ablation: {name})"))
-            upsert_rows(out, [{**r, **prov, "ablation": name} for r in rows], key=ABLATION_KEY)
+        jobs += [("failguard", seed, variant) for seed in seeds]
+        names_of_jobs += [name] * len(seeds)
+    for name, rows in zip(names_of_jobs, evaluate_grid(task, modality, sets, jobs, workers=workers, log=log,
+                                                        force=force)):
+        upsert_rows(out, [{**r, **prov, "ablation": name} for r in rows], key=ABLATION_KEY)
     return out
 

@@ -314,45 +314,55 @@ def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profil
     return rows
 
 
-_WORKER_SETS: dict = {}  # a worker's rollout sets, loaded once per (task, modality, profile)
+_WORKER_SETS: dict = {}  # a worker's rollout sets: {"files": RolloutSets.files, "sets": RolloutSets}
 
 
-def _evaluate_job(job: tuple) -> str:
+def _evaluate_job(job: tuple) -> None:
     """One (detector, seed) in a worker process: load the (cached) rollout sets, fit, score, and
     leave the rows at their cache path."""
-    task, modality, detector, seed, profile, force = job
-    key = (task, modality, repr(profile))
-    if key not in _WORKER_SETS:
-        _WORKER_SETS.clear()  # one cell's rollouts at a time
-        _WORKER_SETS[key] = collect_sets(task, modality, profile, workers=1)  # every file is cached by now
+    task, modality, detector, seed, profile, files, force = job
+    if _WORKER_SETS.get("files") != files:  # one cell's rollouts at a time
+        _WORKER_SETS.clear()
+        sets = collect_sets(task, modality, profile, workers=1)  # every file is cached by now
+        if sets.files != files:
+            raise FgbenchError(f"{task}/{modality}: a worker found other rollout files than the driver; "
+                               "is FGBENCH_CACHE the same for both?")
+        _WORKER_SETS.update(files=files, sets=sets)
     with one_torch_thread():  # also the test scores: the same floats in a worker and in this process
-        cached_evaluate(detector, seed, _WORKER_SETS[key], profile, task, modality, force=force, log=lambda _: None)
-    return detector
+        cached_evaluate(detector, seed, _WORKER_SETS["sets"], profile, task, modality, force=force, log=lambda _: None)
+
+
+def evaluate_grid(task: str, modality: str, sets: RolloutSets, jobs: list[tuple[str, int, Profile]],
+                  workers: int | None = None, log=print, force: bool = False) -> list[list[dict]]:
+    """`cached_evaluate` for each (detector, seed, profile) of `jobs`, the uncached ones in
+    parallel worker processes, one thread each like the rollouts: a fit is small-batch work that
+    one thread does nearly as fast as two, so two fits at once take about half the time of two in
+    turn. Returns each job's rows, in order."""
+    todo = [(task, modality, d, s, p, sets.files, force) for d, s, p in jobs
+            if force or not evaluation_path(d, s, sets, p, task, modality).exists()]
+    if todo:
+        log(f"{task}/{modality}: fitting {len(todo)} detector x seed pairs")
+        _WORKER_SETS.update(files=sets.files, sets=sets)  # jobs run in this process (workers=1) use these
+        try:
+            run_parallel(_evaluate_job, todo, workers=workers, description=f"detectors {task}/{modality}")
+        finally:
+            _WORKER_SETS.clear()
+    return [json.loads(evaluation_path(d, s, sets, p, task, modality).read_text()) for d, s, p in jobs]
 
 
 def run_detection(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
                   workers: int | None = None, log=print, force: bool = False) -> Path:
-    """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV.
-
-    The (detector, seed) fits run in parallel worker processes, one thread each, like the rollouts:
-    a fit is small-batch work that one thread does nearly as fast as two, so two fits at once on
-    two cores take about half the time of two in turn."""
+    """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV."""
     spec = get_task(task)
     spec.modality(modality)
     for d in detectors:
         get_detector(d)  # fail fast on an unknown name, before any rollout
     sets = collect_sets(task, modality, profile, workers=workers)
     seeds = list(range(profile.detector_seeds)) if seeds is None else seeds
-    grid = [(d, s) for d in detectors for s in seeds]
-    todo = [(task, modality, d, s, profile, force) for d, s in grid
-            if force or not evaluation_path(d, s, sets, profile, task, modality).exists()]
-    if todo:
-        log(f"{task}/{modality}: fitting {len(todo)} detector x seed pairs")
-        run_parallel(_evaluate_job, todo, workers=workers, description=f"detectors {task}/{modality}")
+    jobs = [(d, s, profile) for d in detectors for s in seeds]
     out = results_dir() / profile.name / "detection.csv"
     prov = provenance()
-    for detector, seed in grid:
-        rows = json.loads(evaluation_path(detector, seed, sets, profile, task, modality).read_text())
+    for rows in evaluate_grid(task, modality, sets, jobs, workers=workers, log=log, force=force):
         upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
     return out
 
