@@ -3,8 +3,8 @@
 Episodes are seeded (seed = index of the attempt); only successes are kept, and each demo ends
 `post_success_steps` after its first success: a few (5), as robomimic's do, unless the task file
 asks for more. Rollouts run to a fixed horizon, so a policy whose demos stop right after success
-has never seen what to do next; a task whose expert then holds still (lift) records that hold. The file records how many attempts it took,
-so the expert's success rate travels with its data.
+has never seen what to do next; a task whose expert then holds still (lift) records that hold.
+The file records how many attempts it took, so the expert's success rate travels with its data.
 
 Noise injection (DART, Laskey et al. 2017), `DemoConfig.action_noise`: the arm receives the
 expert's action plus seeded Gaussian noise on its pose dims (the gripper dim is left alone), while
