@@ -280,10 +280,15 @@ def _policies_section(results: Path) -> list[str]:
         out += ["### Scripted experts (in-domain, demonstrations)", "", *_table(["task", "successes", "rate"], rows), ""]
     if policies.exists():
         p = pd.read_csv(policies)
-        rows = [[r.task, r.modality, r.variant, f"{r.successes}/{r.rollouts}", _fmt(r.success_rate, digits=2)]
+        rows = [[r.task, r.modality, r.variant, f"{r.successes}/{r.rollouts}", _fmt(r.success_rate, digits=2),
+                 str(r.n_demos), str(r.train_steps), f"{r.train_seconds / 60:.1f}",
+                 f"{r.rollout_steps_per_s_per_worker:.0f}"]
                 for r in p.sort_values(["task", "modality", "variant"]).itertuples()]
         out += ["### Behaviour-cloning policies (rollouts stop at success)", "",
-                *_table(["task", "modality", "variant", "successes", "rate"], rows), ""]
+                "Training time and rollout speed were measured on the 2-core CPU machine that made the row, "
+                "usually with other jobs running beside it.", "",
+                *_table(["task", "modality", "variant", "successes", "rate", "demos", "train steps",
+                         "train min", "rollout steps/s/worker"], rows), ""]
     return (["## Experts and policies", ""] + out) if out else []
 
 
