@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from fgbench.protocols.timing import (band, case_rows, delay_summary, detection_delays, first_alarm, plot_timing,
-                                      pre_onset_alarms, recovery_fraction, settle_delays)
+from fgbench.protocols.timing import (_robust_ylim, band, case_rows, delay_summary, detection_delays, first_alarm,
+                                      plot_timing, pre_onset_alarms, recovery_fraction, settle_delays)
 
 TAU = 1.0
 
@@ -95,3 +95,16 @@ def test_band_and_figure(tmp_path):
     }
     path = plot_timing(panels, tmp_path / "figures" / "timing_x.png", title="t")
     assert path.exists() and path.stat().st_size > 1000
+
+
+def test_timing_y_range_follows_the_bands_not_a_runaway_mean():
+    from matplotlib.figure import Figure
+
+    ax = Figure().add_subplot()
+    # q25/q75 curves and tau near 1; one rollout at 1e5 drives the mean, which is not passed in
+    _robust_ylim(ax, np.array([0.5, 1.0, 2.0]), log_scale=False)
+    lo, hi = ax.get_ylim()
+    assert lo < 0.5 and 2.0 < hi < 3.0
+    ax.set_yscale("log")
+    _robust_ylim(ax, np.array([-1.0, 1.0, 100.0]), log_scale=True)  # non-positive values cannot be drawn on log
+    np.testing.assert_allclose(ax.get_ylim(), (1 / 3, 300))

@@ -153,8 +153,9 @@ def plot_timing(panels: dict[str, dict[str, dict]], path: Path, title: str = "")
 
     detectors = list(panels)
     cases = list(dict.fromkeys(c for d in panels.values() for c in d))
+    # constrained layout leaves room for the suptitle (tight_layout let it overlap the top row)
     fig, axes = plt.subplots(len(detectors), len(cases), figsize=(4.6 * len(cases), 2.4 * len(detectors) + 0.6),
-                             squeeze=False)
+                             squeeze=False, layout="constrained")
     for i, det in enumerate(detectors):
         for j, case in enumerate(cases):
             ax = axes[i][j]
@@ -163,38 +164,61 @@ def plot_timing(panels: dict[str, dict[str, dict]], path: Path, title: str = "")
                 ax.set_axis_off()
                 continue
             success = np.asarray(p["success"], dtype=bool)
+            robust = []  # the medians and bands: the y-range is fitted to them, not to the outlier-driven mean
             for mask, colour, name in ((~success, "tab:red", "failed"), (success, "tab:green", "succeeded")):
                 sel = [s for s, m in zip(p["scores"], mask) if m]
                 if not sel:
                     continue
                 b = band(sel)
                 t = np.arange(len(b["mean"]))
-                ax.plot(t, b["median"], color=colour, lw=1.4, label=f"{name} (n={len(sel)}): median, IQR")
+                ax.plot(t, b["median"], color=colour, lw=1.4, label=f"{name}: median, IQR")
                 ax.fill_between(t, b["q25"], b["q75"], color=colour, alpha=0.2, lw=0)
-                ax.plot(t, b["mean"], color=colour, lw=0.7, ls=":", label="mean")
+                ax.plot(t, b["mean"], color=colour, lw=0.7, ls=":", label=f"{name}: mean")
+                robust += [b["q25"], b["q75"]]
             tau = p["tau"]
             if math.isfinite(tau):
-                ax.axhline(tau, color="k", ls="--", lw=1, label=f"tau = {tau:.3g}")
+                ax.axhline(tau, color="k", ls="--", lw=1, label="tau")
+                robust.append(np.array([tau]))
             ax.axvline(p["onset"], color="tab:orange", lw=1.2, label="onset")
             if p.get("end") is not None:
                 ax.axvline(p["end"], color="tab:orange", ls=":", lw=1.2, label="disturbance ends")
             allv = np.concatenate([np.asarray(s, float) for s in p["scores"]]) if p["scores"] else np.array([1.0])
-            if math.isfinite(tau) and tau > 0 and np.all(allv > 0) and allv.max() / tau > 50:
+            log_scale = math.isfinite(tau) and tau > 0 and np.all(allv > 0) and allv.max() / tau > 50
+            if log_scale:
                 ax.set_yscale("log")
-            ax.set_title(f"{det}: {p.get('label', case)}", fontsize=8)
+            _robust_ylim(ax, np.concatenate(robust) if robust else allv, log_scale)
+            counts = f"{int((~success).sum())} failed, {int(success.sum())} succeeded"
+            tau_text = f", tau {tau:.3g}" if math.isfinite(tau) else ""
+            ax.set_title(f"{det}: {p.get('label', case)}\n{counts}{tau_text}", fontsize=8)
             if i == len(detectors) - 1:
                 ax.set_xlabel("control step")
             if j == 0:
                 ax.set_ylabel("failure score")
-            ax.legend(fontsize=6, loc="best")
+            if i == 0:  # the same entries in every panel: one legend per column
+                ax.legend(fontsize=6, loc="best")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     return path
+
+
+def _robust_ylim(ax, values: np.ndarray, log_scale: bool) -> None:
+    """Fit the y-range to the median/IQR curves and tau, with a margin; a few runaway rollouts (one
+    at 1e5 where the rest sit near 1) would otherwise flatten every other curve to the axis."""
+    v = values[np.isfinite(values)]
+    if log_scale:
+        v = v[v > 0]
+    if not len(v):
+        return
+    lo, hi = float(v.min()), float(v.max())
+    if log_scale:
+        ax.set_ylim(lo / 3, hi * 3)
+    else:
+        pad = 0.1 * (hi - lo) or 0.1 * max(abs(hi), 1.0)
+        ax.set_ylim(lo - pad, hi + pad)
 
 
 # -- the protocol ---------------------------------------------------------------------------------
