@@ -20,9 +20,11 @@ from fgbench.results import results_dir, upsert_rows
 from fgbench.rollout import CollectConfig, collect, load_rollouts
 from fgbench.taskspec import get_task
 
-# Training defaults per modality (low_dim measured: lift 92 %, can 94 % in-domain over 50 rollouts);
-# a task file's [policy.<modality>] table overrides them for its task (square's does, and says why),
-# and a call or a profile overrides both.
+# Training defaults per modality; results/policies.csv has what they reach (low_dim, 50 demos: lift
+# 0.88, can 0.90 in-domain; image, 50 demos, 3000 steps of batch 64, 52 min here beside other jobs:
+# lift 0/50, the arm descends 2-5 cm beside the cube, i.e. the conv trunk has not learnt to localise
+# it). A task file's [policy.<modality>] table overrides them for its task (square's does, and says
+# why), and a call or a profile overrides both.
 POLICY_DEFAULTS = {
     "low_dim": dict(steps=5000, batch_size=256),
     "image": dict(steps=3000, batch_size=64),
