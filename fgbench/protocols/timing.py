@@ -164,7 +164,7 @@ def plot_timing(panels: dict[str, dict[str, dict]], path: Path, title: str = "")
                 ax.set_axis_off()
                 continue
             success = np.asarray(p["success"], dtype=bool)
-            robust = []  # the medians and bands: the y-range is fitted to them, not to the outlier-driven mean
+            robust = []  # the IQR bands (and tau): the y-range is fitted to them, not to the outlier-driven mean
             for mask, colour, name in ((~success, "tab:red", "failed"), (success, "tab:green", "succeeded")):
                 sel = [s for s, m in zip(p["scores"], mask) if m]
                 if not sel:
