@@ -23,7 +23,7 @@ from fgbench.taskspec import get_task
 # Training defaults per modality; results/policies.csv has what they reach (low_dim, 50 demos: lift
 # 0.88, can 0.90 in-domain; image, 50 demos, 3000 steps of batch 64, 52 min here beside other jobs:
 # lift 0/50, the arm descends 2-5 cm beside the cube, i.e. the conv trunk has not learnt to localise
-# it). A task file's [policy.<modality>] table overrides them for its task (square's does, and says
+# it; can 7/50). A task file's [policy.<modality>] table overrides them for its task (square's does, and says
 # why), and a call or a profile overrides both.
 POLICY_DEFAULTS = {
     "low_dim": dict(steps=5000, batch_size=256),
