@@ -37,8 +37,12 @@ def main(
                                 "Ray instance) (FGBENCH_RAY_ADDRESS)."
     ),
 ) -> None:
+    from fgbench.provenance import git_commit
     from fgbench.taskspec import load_task_file
 
+    # Result rows record the commit of the code that runs: read it now (it is cached for the
+    # process), not when the first row is written, which may be after a checkout moved on.
+    git_commit()
     for path in task_file:
         _guard(load_task_file, path)
     from fgbench.parallel import set_backend

@@ -75,3 +75,12 @@ def test_demos_without_task_or_subcommand_explains():
 def test_train_policy_unknown_task():
     result = runner.invoke(app, ["train-policy", "--task", "stack"])
     assert result.exit_code == 2 and "unknown task 'stack'" in result.output
+
+
+def test_the_commit_is_read_when_the_command_starts():
+    # rows written at the end of a long run must name the code that ran, even if HEAD moved meanwhile
+    from fgbench.provenance import git_commit
+
+    git_commit.cache_clear()
+    assert runner.invoke(app, ["list", "tasks"]).exit_code == 0
+    assert git_commit.cache_info().currsize == 1
