@@ -213,6 +213,29 @@ def load_demos(path: Path, obs_keys: list[str], split: str | None = None) -> lis
     return read_dataset(path, obs_keys=obs_keys, filter_key=split)
 
 
+def add_privileged_obs(task: str, episodes: list[Episode], keys: tuple[str, ...]) -> None:
+    """Give each episode the low-dim obs `keys` it lacks, recomputed from its recorded MuJoCo
+    `states` in a low-dim env of the task (our image demos store images and proprioception only;
+    robomimic's image files have the low-dim keys too, and keys an episode has are left alone)."""
+    low_dim_keys = get_task(task).modality("low_dim").obs_keys
+    unknown = sorted(set(keys) - set(low_dim_keys))
+    if unknown:
+        raise FgbenchError(f"{unknown} are not low-dim obs keys of {task} (those are {list(low_dim_keys)})")
+    todo = [ep for ep in episodes if any(k not in ep.obs for k in keys)]
+    if not todo:
+        return
+    with TaskEnv(EnvConfig(task, "in_domain", "low_dim")) as env:
+        env.reset(0)  # builds the model; each state below overwrites the sim's state completely
+        for ep in todo:
+            rows = []
+            for state in ep.states:
+                env.env.sim.set_state_from_flattened(state)
+                rows.append(env.refresh())
+            for k in keys:
+                if k not in ep.obs:
+                    ep.obs[k] = np.stack([r[k] for r in rows])
+
+
 def evaluate_expert(task: str, n: int = 50, workers: int | None = None) -> dict:
     """Success rate of the task's expert over exactly `n` seeded in-domain episodes -> results/experts.csv."""
     from fgbench.provenance import provenance

@@ -8,12 +8,12 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 from fgbench import cache
-from fgbench.demos import DemoConfig, generate_demos, load_demos
+from fgbench.demos import DemoConfig, add_privileged_obs, generate_demos, load_demos
 from fgbench.errors import SpecError
+from fgbench.hdf5io import validate
 from fgbench.policy import PolicyConfig, train_policy
 from fgbench.provenance import provenance
 from fgbench.results import results_dir, upsert_rows
@@ -21,13 +21,14 @@ from fgbench.rollout import CollectConfig, collect, load_rollouts
 from fgbench.taskspec import get_task
 
 # Training defaults per modality; results/policies.csv has what they reach (low_dim, 50 demos: lift
-# 0.88, can 0.90 in-domain; image, 50 demos, 3000 steps of batch 64, 52 min here beside other jobs:
-# lift 0/50, the arm descends 2-5 cm beside the cube, i.e. the conv trunk has not learnt to localise
-# it; can 7/50). A task file's [policy.<modality>] table overrides them for its task (square's does, and says
-# why), and a call or a profile overrides both.
+# 0.88, can 0.90 in-domain). Image, 50 demos, 3000 steps of batch 64 on the action loss alone (52 min
+# here beside other jobs): lift 0/50, the arm descended 2-5 cm beside the cube because the conv
+# trunk had not learnt to localise it; can 7/50. Hence the auxiliary loss on the object's state
+# (fgbench.policy, `aux_keys`). A task file's [policy.<modality>] table overrides these for its task
+# (square's does, and says why), and a call or a profile overrides both.
 POLICY_DEFAULTS = {
     "low_dim": dict(steps=5000, batch_size=256),
-    "image": dict(steps=3000, batch_size=64),
+    "image": dict(steps=3000, batch_size=64, aux_keys=("object",)),
 }
 
 
@@ -43,6 +44,7 @@ def policy_config(task: str, modality: str, **overrides) -> PolicyConfig:
         raise SpecError(f"{spec.source or task}: [policy.{modality}] has unknown key(s) {bad}; allowed: "
                         f"{sorted(set(PolicyConfig.__dataclass_fields__) - fixed)}")
     params = {**POLICY_DEFAULTS[modality], **task_params, **overrides}
+    params = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}  # TOML gives lists
     return PolicyConfig(task=task, modality=modality, obs_keys=tuple(mod.obs_keys), image_keys=image_keys,
                         action_dim=action_dim, image_size=mod.image_size, **params)
 
@@ -72,11 +74,16 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
     config = policy_config(task, modality, **overrides)
     n_demos = default_demos(task) if n_demos is None else n_demos
     demos = ensure_demos(task, modality, n_demos, workers=workers)
-    path = cache.artifact_path("policies", f"{task}-{modality}", config, cache.file_hash(demos), suffix=".pt")
+    path = cache.artifact_path("policies", f"{task}-{modality}", config.hashed(), cache.file_hash(demos),
+                               suffix=".pt")
     if path.exists() and not force:
         return path
-    keys = [*config.obs_keys, *config.image_keys]
+    # auxiliary targets come from the file where it has them (robomimic's image files do), else
+    # from its states
+    in_file = set(validate(demos)["obs_keys"])
+    keys = [*config.obs_keys, *config.image_keys, *(k for k in config.aux_keys if k in in_file)]
     train, valid = load_demos(demos, keys, "train"), load_demos(demos, keys, "valid")
+    add_privileged_obs(task, [*train, *valid], config.aux_keys)
     result = train_policy(config, train, valid, log=log)
     result.policy.save(path, extra={
         "demos": str(demos), "demos_hash": cache.file_hash(demos), "n_demos": n_demos,
@@ -109,7 +116,7 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
             "train_steps": policy.config.steps, "train_seconds": round(policy.extra.get("train_seconds", 0.0), 1),
             "valid_loss": round(policy.extra.get("valid_loss", float("nan")), 5),
             "rollout_steps_per_s_per_worker": round(steps / seconds, 1),
-            "policy_config_hash": cache.config_hash(asdict(policy.config)),
+            "policy_config_hash": cache.config_hash(policy.config.hashed()),
             **provenance(),
         })
     upsert_rows(results_dir() / "policies.csv", rows, key=["task", "modality", "variant"])

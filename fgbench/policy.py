@@ -8,6 +8,12 @@ low_dim: an MLP over robomimic's low-dim keys, standardised with the demos' stat
 image:   per camera a small conv trunk with spatial softmax (keypoints), concatenated with the
          standardised proprioception, then an MLP. It is smaller than robomimic's ResNet-18 trunk
          because that trunk trains too slowly on two CPU cores to be rerun by users.
+         Trained on the action loss alone, the trunk did not learn where the object is (lift: a
+         linear probe from its keypoints to the cube's xy had R^2 < 0; the arm descended beside the
+         cube), because proprioception alone fits the demos' actions well. `aux_keys` adds a
+         training-only linear head that predicts privileged state (the demos' `object` obs) from
+         the encoder's input, so the keypoints must locate the object; the head is not used at run
+         time and h, a are unchanged in meaning.
 A checkpoint holds config, normalisation statistics and weights in one file.
 """
 
@@ -44,6 +50,17 @@ class PolicyConfig:
     weight_decay: float = 0.0
     shift_augment: int = 4  # pixels of random shift for image policies (0 = off)
     seed: int = 0
+    # privileged low-dim keys predicted from the encoder's input during training only (see above)
+    aux_keys: tuple[str, ...] = ()
+    aux_weight: float = 1.0  # weight of the auxiliary loss (standardised MSE) beside the action MSE
+
+    def hashed(self) -> dict:
+        """What cache keys hash: every field, except the auxiliary-loss ones while it is off (they
+        were added after policies were cached, and those keep their keys)."""
+        d = asdict(self)
+        if not self.aux_keys:
+            del d["aux_keys"], d["aux_weight"]
+        return d
 
 
 class SpatialSoftmax(nn.Module):
@@ -89,7 +106,11 @@ class BCPolicy(nn.Module):
         self.config = config
         self.obs_dims = dict(obs_dims)
         low_dim = sum(obs_dims[k] for k in config.obs_keys)
-        for key in config.obs_keys:
+        overlap = sorted(set(config.aux_keys) & set(config.obs_keys))
+        if overlap:
+            raise FgbenchError(f"aux_keys {overlap} are also policy inputs; an auxiliary target must be "
+                               "state the policy does not observe")
+        for key in (*config.obs_keys, *config.aux_keys):
             mean, std = stats[key]
             self.register_buffer(f"mean_{key}", torch.as_tensor(mean, dtype=torch.float32))
             self.register_buffer(f"std_{key}", torch.as_tensor(std, dtype=torch.float32))
@@ -97,21 +118,40 @@ class BCPolicy(nn.Module):
         in_dim = low_dim + sum(t.out_dim for t in self.trunks.values())
         self.encoder = mlp([in_dim, *config.encoder_sizes, config.hidden_dim], final_act=True)
         self.decoder = mlp([config.hidden_dim, *config.decoder_sizes, config.action_dim], final_act=False)
+        aux_dim = sum(obs_dims[k] for k in config.aux_keys)
+        self.aux_head = nn.Linear(in_dim, aux_dim) if config.aux_keys else None
+
+    def _standardise(self, obs: dict[str, torch.Tensor], key: str) -> torch.Tensor:
+        return (obs[key].float() - getattr(self, f"mean_{key}")) / getattr(self, f"std_{key}")
+
+    def _inputs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The encoder MLP's input: standardised low-dim obs and each camera's keypoints."""
+        parts = [self._standardise(obs, k) for k in self.config.obs_keys]
+        for key, trunk in self.trunks.items():
+            img = obs[key].float().permute(0, 3, 1, 2) / 255.0
+            parts.append(trunk(img))
+        return torch.cat(parts, dim=-1)
 
     # -- the split ---------------------------------------------------------------------------------
     def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """obs: key -> (B, ...) float tensors (images (B, H, W, 3) uint8 or float in [0, 255])."""
-        parts = [(obs[k].float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}") for k in self.config.obs_keys]
-        for key, trunk in self.trunks.items():
-            img = obs[key].float().permute(0, 3, 1, 2) / 255.0
-            parts.append(trunk(img))
-        return self.encoder(torch.cat(parts, dim=-1))
+        return self.encoder(self._inputs(obs))
 
     def decode(self, h: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.decoder(h))
 
     def forward(self, obs):
         return self.decode(self.encode(obs))
+
+    def losses(self, obs: dict[str, torch.Tensor], actions: torch.Tensor, reduction: str = "mean") -> dict:
+        """Training losses: `action` (MSE) and, with aux_keys, `aux` (MSE of the standardised
+        privileged state predicted by the auxiliary head; obs must then hold the aux keys)."""
+        inputs = self._inputs(obs)
+        out = {"action": F.mse_loss(self.decode(self.encoder(inputs)), actions, reduction=reduction)}
+        if self.aux_head is not None:
+            target = torch.cat([self._standardise(obs, k) for k in self.config.aux_keys], dim=-1)
+            out["aux"] = F.mse_loss(self.aux_head(inputs), target, reduction=reduction)
+        return out
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +191,7 @@ def load_policy(path: str | Path) -> BCPolicy:
     cfg = payload["config"]
     config = PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
     dims = payload["obs_dims"]
-    dummy = {k: (np.zeros(dims[k]), np.ones(dims[k])) for k in config.obs_keys}
+    dummy = {k: (np.zeros(dims[k]), np.ones(dims[k])) for k in (*config.obs_keys, *config.aux_keys)}
     policy = BCPolicy(config, dims, dummy)
     policy.load_state_dict(payload["state_dict"])
     policy.eval()
@@ -188,14 +228,18 @@ class TrainResult:
 def train_policy(config: PolicyConfig, train: list[Episode], valid: list[Episode], log=None) -> TrainResult:
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
-    obs_dims = {k: int(train[0].obs[k].shape[-1]) for k in config.obs_keys}
+    missing = sorted(set(config.aux_keys) - set(train[0].obs))
+    if missing:
+        raise FgbenchError(f"the training episodes lack the auxiliary target(s) {missing}; load them with "
+                           "the demos (fgbench.pipeline.ensure_policy fills them in from the demos' states)")
+    obs_dims = {k: int(train[0].obs[k].shape[-1]) for k in (*config.obs_keys, *config.aux_keys)}
     stats = {}
-    for k in config.obs_keys:
+    for k in obs_dims:
         x = _stack(train, k).astype(np.float64)
         stats[k] = (x.mean(0), np.maximum(x.std(0), 1e-3))
     policy = BCPolicy(config, obs_dims, stats)
 
-    keys = (*config.obs_keys, *config.image_keys)
+    keys = (*config.obs_keys, *config.image_keys, *config.aux_keys)
     data = {k: torch.as_tensor(_stack(train, k)) for k in keys}
     actions = torch.as_tensor(np.concatenate([ep.actions for ep in train]), dtype=torch.float32)
     vdata = {k: torch.as_tensor(_stack(valid, k)) for k in keys} if valid else None
@@ -211,27 +255,37 @@ def train_policy(config: PolicyConfig, train: list[Episode], valid: list[Episode
         if config.shift_augment:
             for k in config.image_keys:
                 batch[k] = _random_shift(batch[k], config.shift_augment, gen)
-        loss = F.mse_loss(policy(batch), actions[idx])
+        losses = policy.losses(batch, actions[idx])
+        loss = losses["action"] + config.aux_weight * losses["aux"] if "aux" in losses else losses["action"]
         opt.zero_grad()
         loss.backward()
         opt.step()
-        running = 0.98 * running + 0.02 * loss.item() if step > 1 else loss.item()
+        # `running` tracks the action loss (comparable across configs), not the weighted total
+        running = 0.98 * running + 0.02 * losses["action"].item() if step > 1 else losses["action"].item()
         if step % max(1, config.steps // 10) == 0 or step == config.steps:
-            vloss = _eval_loss(policy, vdata, vactions) if vdata else float("nan")
-            history.append({"step": step, "train_loss": running, "valid_loss": vloss})
+            vlosses = _eval_losses(policy, vdata, vactions) if vdata else {"action": float("nan")}
+            entry = {"step": step, "train_loss": running, "valid_loss": vlosses["action"]}
+            if "aux" in vlosses:
+                entry["valid_aux_loss"] = vlosses["aux"]  # standardised MSE: 1 - R^2 of the privileged state
+            history.append(entry)
             if log:
-                log(f"step {step}/{config.steps}  train {running:.4f}  valid {vloss:.4f}")
+                log(f"step {step}/{config.steps}  train {running:.4f}  valid {vlosses['action']:.4f}"
+                    + (f"  valid aux {vlosses['aux']:.3f}" if "aux" in vlosses else ""))
     policy.eval()
     seconds = time.perf_counter() - start
     return TrainResult(policy, running, history[-1]["valid_loss"], seconds, history)
 
 
 @torch.no_grad()
-def _eval_loss(policy: BCPolicy, data, actions, batch: int = 1024) -> float:
+def _eval_losses(policy: BCPolicy, data, actions, batch: int = 1024) -> dict[str, float]:
+    """Mean per-element losses over a whole split (validation)."""
     policy.eval()
-    total = 0.0
+    totals: dict[str, float] = {}
     for i in range(0, len(actions), batch):
-        total += F.mse_loss(policy({k: v[i:i + batch] for k, v in data.items()}), actions[i:i + batch],
-                            reduction="sum").item()
+        losses = policy.losses({k: v[i:i + batch] for k, v in data.items()}, actions[i:i + batch], reduction="sum")
+        for name, value in losses.items():
+            totals[name] = totals.get(name, 0.0) + value.item()
     policy.train()
-    return total / (len(actions) * actions.shape[1])
+    aux_dim = sum(policy.obs_dims[k] for k in policy.config.aux_keys)
+    sizes = {"action": actions.shape[1], "aux": aux_dim}
+    return {name: total / (len(actions) * sizes[name]) for name, total in totals.items()}

@@ -32,11 +32,11 @@ def test_default_cache_keys_are_unchanged(task):
     old_fields = {k: v for k, v in asdict(config).items() if k not in ("action_noise", "post_success_steps")}
     assert demo_path(config) == cache.artifact_path("demos", f"{task}-low_dim", old_fields,
                                                     demos._expert_version(task))
-    assert cache.config_hash(policy_config(task, "low_dim")) == POLICY_CONFIG_HASHES[task]
+    assert cache.config_hash(policy_config(task, "low_dim").hashed()) == POLICY_CONFIG_HASHES[task]
 
 
 def test_policy_config_keys_are_unchanged():
-    assert cache.config_hash(policy_config("lift", "low_dim")) == POLICY_CONFIG_HASHES["lift"]
+    assert cache.config_hash(policy_config("lift", "low_dim").hashed()) == POLICY_CONFIG_HASHES["lift"]
 
 
 def test_post_success_steps_come_from_the_task_file_and_key_the_demos():

@@ -51,13 +51,71 @@ def test_policy_encode_decode_shapes_low_dim_and_image():
     assert a.shape == (5, 7) and torch.all(a.abs() <= 1)
 
     config = policy_config("lift", "image", conv_channels=(8, 8, 8))
-    dims = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+    assert config.aux_keys == ("object",)  # a training-time target only
+    dims = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
     policy = BCPolicy(config, dims, {k: (np.zeros(d), np.ones(d)) for k, d in dims.items()})
-    obs = {k: torch.zeros(2, d) for k, d in dims.items()}
+    obs = {k: torch.zeros(2, d) for k, d in dims.items() if k != "object"}
     obs.update({k: torch.randint(0, 255, (2, 84, 84, 3), dtype=torch.uint8) for k in config.image_keys})
     assert config.image_keys == ("agentview_image", "robot0_eye_in_hand_image")
     assert policy.encode(obs).shape == (2, config.hidden_dim)
     assert policy.decode(policy.encode(obs)).shape == (2, 7)
+
+
+def test_privileged_obs_recomputed_from_the_states_match_the_recorded_ones(lift_demos):
+    from fgbench.demos import add_privileged_obs
+
+    episodes = load_demos(lift_demos[0], KEYS)
+    recorded = [ep.obs.pop("object") for ep in episodes]
+    add_privileged_obs("lift", episodes, ("object",))
+    for ep, obs in zip(episodes, recorded):
+        np.testing.assert_array_equal(ep.obs["object"][0], obs[0])
+        # robosuite samples its observables after mj_step, whose body poses are those of the state
+        # before the last substep's integration: sub-millimetre lag while the cube settles
+        np.testing.assert_allclose(ep.obs["object"], obs, atol=2e-3)
+    with pytest.raises(FgbenchError, match="not low-dim obs keys"):
+        add_privileged_obs("lift", episodes, ("cube_pose",))
+
+
+def _blob_episodes(n_episodes: int, seed: int) -> list:
+    """Image episodes whose 'object' (x, y) is where a bright blob sits in the agentview image and
+    which the proprioception says nothing about."""
+    from fgbench.hdf5io import Episode
+
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for _ in range(n_episodes):
+        T = 20
+        xy = rng.uniform(0.15, 0.85, (T, 2))
+        img = np.zeros((T, 84, 84, 3), np.uint8)
+        for t, (x, y) in enumerate((xy * 84).astype(int)):
+            img[t, y - 5:y + 5, x - 5:x + 5] = 255
+        obs = {"robot0_eef_pos": rng.normal(size=(T, 3)), "robot0_eef_quat": rng.normal(size=(T, 4)),
+               "robot0_gripper_qpos": rng.normal(size=(T, 2)), "agentview_image": img,
+               "robot0_eye_in_hand_image": np.zeros_like(img), "object": xy}
+        episodes.append(Episode(obs=obs, actions=np.zeros((T, 7)), rewards=np.zeros(T), dones=np.zeros(T),
+                                states=np.zeros((T, 1))))
+    return episodes
+
+
+def test_the_auxiliary_loss_makes_the_keypoints_locate_the_object_and_stays_out_of_the_policy(tmp_path):
+    config = policy_config("lift", "image", conv_channels=(8, 8, 8), steps=300, batch_size=32, shift_augment=0,
+                           hidden_dim=16, encoder_sizes=(32,), decoder_sizes=(32,))
+    torch.set_num_threads(1)
+    result = train_policy(config, _blob_episodes(12, 0), _blob_episodes(4, 1))
+    aux = [h["valid_aux_loss"] for h in result.history]
+    # standardised MSE on held-out episodes: 1 - R^2 of the blob's position predicted from keypoints
+    assert aux[-1] < 0.3 and aux[-1] < aux[0]
+    # the head is training-only: acting needs no privileged state, and the checkpoint round-trips it
+    obs = {k: v[0] for k, v in _blob_episodes(1, 2)[0].obs.items() if k != "object"}
+    action, h = result.policy.act(obs)
+    assert action.shape == (7,) and h.shape == (16,)
+    loaded = load_policy(result.policy.save(tmp_path / "aux.pt"))
+    np.testing.assert_array_equal(loaded.act(obs)[1], h)
+    with pytest.raises(FgbenchError, match="lack the auxiliary target"):
+        episodes = _blob_episodes(2, 3)
+        for ep in episodes:
+            del ep.obs["object"]
+        train_policy(config, episodes, [])
 
 
 def test_training_fits_the_demos_and_checkpoint_round_trips(lift_policy, lift_demos):
