@@ -347,6 +347,44 @@ def _policy_mismatches(frames: dict[str, pd.DataFrame]) -> list[str]:
     return out + ([""] if out else [])
 
 
+def _thresholds(name: str, df: pd.DataFrame) -> dict[tuple, float]:
+    """(task, modality, detector, seed) -> the calibrated threshold a table's rows used; for the
+    ablation table only its `full` rows (the default FailGuard, the same fit as detection's)."""
+    if "metric" not in df or "seed" not in df:
+        return {}
+    rows = df[df["metric"] == "threshold"]
+    if name == "ablation":
+        rows = rows[rows.get("ablation") == "full"].assign(detector="failguard")
+    out = {}
+    for key, values in rows.groupby(["task", "modality", "detector", "seed"])["value"]:
+        out[key] = float(values.iloc[0])
+    return out
+
+
+def _fit_mismatches(frames: dict[str, pd.DataFrame]) -> list[str]:
+    """A warning for every cell where two tables used different fits of the same detector and seed.
+    A fit's calibrated threshold is a deterministic function of the fit (training and calibration
+    rollouts, config, fit code), so tables whose thresholds disagree were not computed on the same
+    fitted detector, e.g. one table was refitted after the fit code changed and another was not."""
+    by_key: dict[tuple, dict[str, float]] = {}
+    for name, df in frames.items():
+        for key, tau in _thresholds(name, df).items():
+            by_key.setdefault(key, {})[name] = tau
+    stale: dict[tuple[str, str], set[str]] = {}
+    for (task, modality, detector, seed), taus in sorted(by_key.items()):
+        values = list(taus.values())
+        # CSV round trips keep ~15 digits; inf == inf; two NaN thresholds (no fit) agree
+        same = all(math.isclose(v, values[0], rel_tol=1e-9) or (math.isnan(v) and math.isnan(values[0]))
+                   for v in values)
+        if not same:
+            stale.setdefault((task, modality), set()).add(
+                f"{detector} seed {seed}: " + ", ".join(f"`{n}` τ={v:.6g}" for n, v in taus.items()))
+    out = [f"> **Note:** the {task}/{modality} tables used different fits of the same detector "
+           f"({'; '.join(sorted(details))}); rerun the older tables before comparing them."
+           for (task, modality), details in sorted(stale.items())]
+    return out + ([""] if out else [])
+
+
 def build(results: Path, profile: str) -> str:
     """The leaderboard's Markdown, from results/<profile>/*.csv and results/{experts,policies}.csv."""
     frames = {name: df for name in SECTIONS if (df := _load(results, profile, name)) is not None}
@@ -366,6 +404,7 @@ def build(results: Path, profile: str) -> str:
         "robomimic's human demonstrations and other policies.", "",
     ]
     lines += _policy_mismatches(frames)
+    lines += _fit_mismatches(frames)
     lines += _detection_section(frames["detection"], ref)
     if "ablation" in frames:
         lines += _ablation_section(frames["ablation"], ref)

@@ -112,3 +112,27 @@ def test_tables_of_one_cell_from_different_policies_are_flagged(tmp_path):
     text = lb.build(tmp_path, "t")
     assert "the lift/low_dim tables come from different policy checkpoints" in text
     assert "`detection` aaaa" in text and "`timing` bbbb" in text
+
+
+def test_tables_of_one_cell_from_different_fits_are_flagged(tmp_path):
+    # the calibrated threshold identifies a fit: can's timing table once kept thresholds of fits the
+    # detection table had since replaced (fit code changed), and nothing said so
+    def with_tau(rows, tau, **extra):
+        tau_row = {**rows[0], "pool": "all", "metric": "threshold", "value": tau, "reason": ""}
+        return [{**r, **extra} for r in [*rows, tau_row]]
+
+    _write(tmp_path, with_tau(_rows("failguard", 0, 0.8), 0.4123) + with_tau(_rows("knn", 0, 0.6), float("inf")))
+    ablation = with_tau(_rows("failguard", 0, 0.8), 0.4123, ablation="full") \
+        + with_tau(_rows("failguard", 0, 0.7), 0.9, ablation="no_bce")  # another config: another fit, not compared
+    upsert_rows(tmp_path / "t" / "ablation.csv", ablation,
+                key=["task", "modality", "detector", "seed", "pool", "metric", "ablation"])
+    timing = with_tau(_rows("knn", 0, 0.6), float("inf"), case="shift")
+    upsert_rows(tmp_path / "t" / "timing.csv", timing, key=["task", "modality", "detector", "seed", "pool", "metric"])
+    assert "different fits" not in lb.build(tmp_path, "t")
+
+    timing = with_tau(_rows("failguard", 0, 0.7), 0.3977, case="shift")
+    upsert_rows(tmp_path / "t" / "timing.csv", timing, key=["task", "modality", "detector", "seed", "pool", "metric"])
+    text = lb.build(tmp_path, "t")
+    assert "the lift/low_dim tables used different fits of the same detector" in text
+    assert "failguard seed 0: `detection` τ=0.4123, `ablation` τ=0.4123, `timing` τ=0.3977" in text
+    assert "knn" not in text.split("different fits")[1].split("\n")[0]
