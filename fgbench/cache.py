@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 
@@ -60,7 +61,8 @@ def artifact_path(stage: str, name: str, *parts, suffix: str = ".hdf5") -> Path:
 
 def entries(stage: str | None = None) -> list[dict]:
     """Every artifact in the cache (optionally one stage's): stage, name, path, bytes, mtime, and
-    whether it is an unfinished write (`*.partial`, left behind by a killed run)."""
+    whether it is an unfinished write (`*.partial`, left behind by a killed run). A folder (the
+    checkpointed attempts of unfinished demos) is one entry of its files' total size."""
     root = cache_root()
     out = []
     for stage_dir in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
@@ -71,6 +73,11 @@ def entries(stage: str | None = None) -> list[dict]:
                 st = path.stat()
                 out.append({"stage": stage_dir.name, "name": path.name, "path": path, "bytes": st.st_size,
                             "mtime": st.st_mtime, "partial": path.name.endswith(".partial")})
+            elif path.is_dir():
+                files = [f.stat() for f in path.rglob("*") if f.is_file()]
+                out.append({"stage": stage_dir.name, "name": path.name + "/", "path": path,
+                            "bytes": sum(f.st_size for f in files),
+                            "mtime": max((f.st_mtime for f in files), default=path.stat().st_mtime), "partial": False})
     return out
 
 
@@ -85,5 +92,8 @@ def gc(older_than_days: float | None = None, stage: str | None = None, dry_run: 
               if e["partial"] or (older_than_days is not None and now - e["mtime"] > older_than_days * 86400)]
     if not dry_run:
         for e in doomed:
-            e["path"].unlink(missing_ok=True)
+            if e["path"].is_dir():
+                shutil.rmtree(e["path"], ignore_errors=True)
+            else:
+                e["path"].unlink(missing_ok=True)
     return doomed

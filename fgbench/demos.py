@@ -6,6 +6,11 @@ asks for more. Rollouts run to a fixed horizon, so a policy whose demos stop rig
 has never seen what to do next; a task whose expert then holds still (lift) records that hold.
 The file records how many attempts it took, so the expert's success rate travels with its data.
 
+Attempts run in seed order, in chunks whose outcomes are kept in the cache (`attempts_dir`) until
+the demos file is written: a killed run resumes where it stopped, and a run that ran out of
+attempts keeps them for a rerun with a smaller `--n`. The demos are the first `n` successes in
+seed order, so a resumed run writes the same file as an uninterrupted one.
+
 Noise injection (DART, Laskey et al. 2017), `DemoConfig.action_noise`: the arm receives the
 expert's action plus seeded Gaussian noise on its pose dims (the gripper dim is left alone), while
 the demo records the expert's clean action, so the demos visit states slightly off the expert's
@@ -15,6 +20,8 @@ path and label them with the expert's correction. The default `None` means the t
 
 from __future__ import annotations
 
+import pickle
+import shutil
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -25,12 +32,13 @@ from fgbench import cache
 from fgbench.envs import EnvConfig, TaskEnv
 from fgbench.errors import FgbenchError
 from fgbench.experts import get_expert
-from fgbench.hdf5io import Episode, read_dataset, write_dataset
+from fgbench.hdf5io import Episode, atomic_path, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
 from fgbench.taskspec import get_task
 
 POST_SUCCESS_STEPS = 5
 DEMO_SEED_OFFSET = 1_000_000  # demo seeds never coincide with rollout seeds
+ATTEMPT_CHUNK = 50  # expert attempts between two checkpoints of their outcomes
 
 
 @dataclass(frozen=True)
@@ -39,7 +47,8 @@ class DemoConfig:
     modality: str = "low_dim"
     n: int = 50
     variant: str = "in_domain"
-    max_attempts_factor: int = 3  # give up after n * factor attempts
+    # give up after n * factor attempts; None = the task file's `[demos] max_attempts_factor`, else 3
+    max_attempts_factor: int | None = None
     valid_fraction: float = 0.1
     split_seed: int = 0
     # std of the Gaussian noise added to the executed arm-pose action dims (the recorded action stays
@@ -50,9 +59,11 @@ class DemoConfig:
     post_success_steps: int | None = None
 
     def resolved(self) -> "DemoConfig":
-        """The same config with `action_noise` and `post_success_steps` taken from the task file
-        where they are None."""
+        """The same config with `action_noise`, `post_success_steps` and `max_attempts_factor`
+        taken from the task file where they are None."""
         task_demos = get_task(self.task).demos
+        if self.max_attempts_factor is None:
+            self = replace(self, max_attempts_factor=int(task_demos.get("max_attempts_factor", 3)))
         if self.action_noise is None:
             self = replace(self, action_noise=float(task_demos.get("action_noise", 0.0)))
         if self.post_success_steps is None:
@@ -169,28 +180,42 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
     if path.exists() and not force:
         return path, dict(read_stats(path))
     env_config = EnvConfig(config.task, config.variant, config.modality)
-    kept: list[Episode] = []
-    attempts = 0
-    seconds = 0.0
+    store = attempts_dir(config)
+    if force:
+        shutil.rmtree(store, ignore_errors=True)
+    done = _load_attempts(store)  # (seed, episode or None, seconds), seeds consecutive from the offset
     max_attempts = config.n * config.max_attempts_factor
-    next_seed = DEMO_SEED_OFFSET
-    while len(kept) < config.n and attempts < max_attempts:
-        # attempt a batch sized by the success rate so far
-        rate = len(kept) / attempts if attempts else 1.0
-        batch = min(max_attempts - attempts, max(2, int(np.ceil((config.n - len(kept)) / max(rate, 0.2)))))
-        jobs = [(env_config, s, config.action_noise, config.post_success_steps)
-                for s in range(next_seed, next_seed + batch)]
-        next_seed += batch
-        for seed, episode, sec in run_parallel(run_expert_episode, jobs, workers=workers,
-                                               description=f"demos {config.task}/{config.modality}"):
-            attempts += 1
-            seconds += sec
-            if episode is not None and len(kept) < config.n:
-                kept.append(episode)
+
+    def n_successes() -> int:
+        return sum(ep is not None for _, ep, _ in done)
+
+    while n_successes() < config.n and len(done) < max_attempts:
+        # attempt a chunk sized by the success rate so far
+        rate = n_successes() / len(done) if done else 1.0
+        chunk = min(max_attempts - len(done), ATTEMPT_CHUNK,
+                    max(2, int(np.ceil((config.n - n_successes()) / max(rate, 0.2)))))
+        first = DEMO_SEED_OFFSET + len(done)
+        jobs = [(env_config, s, config.action_noise, config.post_success_steps) for s in range(first, first + chunk)]
+        results = run_parallel(run_expert_episode, jobs, workers=workers,
+                               description=f"demos {config.task}/{config.modality} ({n_successes()}/{config.n} kept)")
+        with atomic_path(store / f"seeds-{first:09d}-{first + chunk - 1:09d}.pkl") as tmp:
+            tmp.write_bytes(pickle.dumps(results))
+        done += results
+    # the first n successes; the attempts (and seconds) it took to reach the n-th of them
+    kept: list[Episode] = []
+    attempts, seconds = 0, 0.0
+    for _, episode, sec in done:
+        if len(kept) == config.n:
+            break
+        attempts += 1
+        seconds += sec
+        if episode is not None:
+            kept.append(episode)
     if len(kept) < config.n:
         raise FgbenchError(
             f"the {config.task} expert succeeded in only {len(kept)} of {attempts} attempts; "
-            f"{config.n} demos needed (ask for fewer with --n, or improve the expert)")
+            f"{config.n} demos needed (ask for fewer with --n: the attempts are kept in {store} and reused; "
+            "or allow more with the task file's [demos] max_attempts_factor, or improve the expert)")
     rng = np.random.default_rng(config.split_seed)
     order = rng.permutation(len(kept))
     n_valid = max(1, int(round(config.valid_fraction * len(kept)))) if len(kept) > 1 else 0
@@ -199,7 +224,32 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
         env_args = env.env_args()
     stats = {"expert_attempts": attempts, "expert_successes": len(kept), "expert_seconds": round(seconds, 2)}
     write_dataset(path, kept, env_args, masks=masks, attrs={**stats, "config": config.hashed()})
+    shutil.rmtree(store, ignore_errors=True)  # the demos file holds what is needed now
     return path, stats
+
+
+def attempts_dir(config: DemoConfig) -> Path:
+    """Where the outcomes of a demo config's expert attempts wait for its demos file: keyed by what
+    decides an attempt (task, variant, modality, noise, post-success steps, the expert's code), not
+    by how many demos are wanted, so any `n` reuses them."""
+    c = config.resolved()
+    decides = {k: getattr(c, k) for k in ("task", "variant", "modality", "action_noise", "post_success_steps")}
+    return cache.artifact_path("demos", f"{c.task}-{c.modality}-attempts", decides, _expert_version(c.task), suffix="")
+
+
+def _load_attempts(store: Path) -> list[tuple[int, Episode | None, float]]:
+    """The attempts checkpointed in `store`, in seed order, up to the first missing chunk (a chunk
+    whose write was interrupted is simply attempted again)."""
+    done: list = []
+    for chunk in sorted(store.glob("seeds-*.pkl")):  # zero-padded seeds: name order = seed order
+        first = int(chunk.stem.split("-")[1])
+        if first != DEMO_SEED_OFFSET + len(done):
+            break
+        try:
+            done += pickle.loads(chunk.read_bytes())  # our own cache artifact
+        except Exception:  # unreadable (disk trouble): redo it and everything after it
+            break
+    return done
 
 
 def read_stats(path: Path) -> dict:

@@ -226,6 +226,21 @@ class TrainResult:
 
 
 def train_policy(config: PolicyConfig, train: list[Episode], valid: list[Episode], log=None) -> TrainResult:
+    if not config.image_keys:
+        return _train(config, train, valid, log)
+    # An image policy's backward pass fills with denormal floats as the keypoints sharpen: lift with
+    # the auxiliary loss slowed from 0.3 to 2 s a step (measured: 2.0 vs 0.25 s per forward-backward
+    # of its trained weights without and with flushing). Flushing them to zero changes no result
+    # that matters and is what GPUs do by default. (Low-dim policies never slowed; their training
+    # is left exactly as their cached checkpoints were made.)
+    torch.set_flush_denormal(True)
+    try:
+        return _train(config, train, valid, log)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log=None) -> TrainResult:
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     missing = sorted(set(config.aux_keys) - set(train[0].obs))

@@ -29,7 +29,8 @@ def test_default_cache_keys_are_unchanged(task):
     assert cache.config_hash(DemoConfig(task, post_success_steps=demos.POST_SUCCESS_STEPS).hashed()) \
         == DEMO_CONFIG_HASHES[task]
     # the demo path hashes exactly what it hashed before: the old fields, then the expert's version
-    old_fields = {k: v for k, v in asdict(config).items() if k not in ("action_noise", "post_success_steps")}
+    old_fields = {k: v for k, v in asdict(config.resolved()).items() if k not in ("action_noise", "post_success_steps")}
+    assert old_fields["max_attempts_factor"] == 3  # resolved from the task file's default
     assert demo_path(config) == cache.artifact_path("demos", f"{task}-low_dim", old_fields,
                                                     demos._expert_version(task))
     assert cache.config_hash(policy_config(task, "low_dim").hashed()) == POLICY_CONFIG_HASHES[task]

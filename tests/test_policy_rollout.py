@@ -102,6 +102,8 @@ def test_the_auxiliary_loss_makes_the_keypoints_locate_the_object_and_stays_out_
                            hidden_dim=16, encoder_sizes=(32,), decoder_sizes=(32,))
     torch.set_num_threads(1)
     result = train_policy(config, _blob_episodes(12, 0), _blob_episodes(4, 1))
+    # image training flushes denormals (they made it 7x slower) and gives the process back unflushed
+    assert (torch.tensor([1e-40]) * 1.0).item() != 0.0
     aux = [h["valid_aux_loss"] for h in result.history]
     # standardised MSE on held-out episodes: 1 - R^2 of the blob's position predicted from keypoints
     assert aux[-1] < 0.3 and aux[-1] < aux[0]
