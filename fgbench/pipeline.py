@@ -21,11 +21,12 @@ from fgbench.rollout import CollectConfig, collect, load_rollouts
 from fgbench.taskspec import get_task
 
 # Training defaults per modality; results/policies.csv has what they reach (low_dim, 50 demos: lift
-# 0.88, can 0.90 in-domain). Image, 50 demos, 3000 steps of batch 64 on the action loss alone (52 min
-# here beside other jobs): lift 0/50, the arm descended 2-5 cm beside the cube because the conv
-# trunk had not learnt to localise it; can 7/50. Hence the auxiliary loss on the object's state
-# (fgbench.policy, `aux_keys`). A task file's [policy.<modality>] table overrides these for its task
-# (square's does, and says why), and a call or a profile overrides both.
+# 0.88, can 0.90 in-domain). Image, 50 demos, 3000 steps of batch 64 on the action loss alone: lift
+# 0/50, the arm descended 2-5 cm beside the cube because the conv trunk had not learnt to localise
+# it; can 7/50. With the auxiliary loss on the object's state (fgbench.policy, `aux_keys`): lift
+# 39/50 (6000 steps: 42/50, its task file's default), can 44/50, 11-12 min of training each here.
+# A task file's [policy.<modality>] table overrides these for its task (square's does, and says
+# why), and a call or a profile overrides both.
 POLICY_DEFAULTS = {
     "low_dim": dict(steps=5000, batch_size=256),
     "image": dict(steps=3000, batch_size=64, aux_keys=("object",)),
