@@ -96,7 +96,8 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
 
 def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[str] | None = None, n: int = 50,
                     seed: int = 0, workers: int | None = None, record_frames: bool = False) -> list[dict]:
-    """Success rate over `n` seeded rollouts per variant; rows upserted into results/policies.csv."""
+    """Success rate over `n` seeded rollouts per variant; each variant's row is upserted into
+    results/policies.csv as soon as it is measured (a long evaluation stopped midway keeps those)."""
     from fgbench.policy import load_policy
 
     spec = get_task(task)
@@ -110,7 +111,7 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
         successes = sum(r.success for r in rollouts)
         seconds = sum(r.meta["seconds"] for r in rollouts)
         steps = sum(len(r) for r in rollouts)
-        rows.append({
+        row = {
             "task": task, "modality": modality, "variant": variant, "rollouts": n, "successes": successes,
             "success_rate": round(successes / n, 4), "eval_seeds": f"{seed}-{seed + n - 1}",
             "policy_hash": cache.file_hash(policy_path), "n_demos": policy.extra.get("n_demos"),
@@ -119,6 +120,7 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
             "rollout_steps_per_s_per_worker": round(steps / seconds, 1),
             "policy_config_hash": cache.config_hash(policy.config.hashed()),
             **provenance(),
-        })
-    upsert_rows(results_dir() / "policies.csv", rows, key=["task", "modality", "variant"])
+        }
+        upsert_rows(results_dir() / "policies.csv", [row], key=["task", "modality", "variant"])
+        rows.append(row)
     return rows

@@ -178,3 +178,23 @@ def test_collect_rejects_a_policy_of_another_task(short_rollouts, tmp_path):
     policy_path, _, _ = short_rollouts
     with pytest.raises(FgbenchError, match="is a lift/low_dim policy, not can/low_dim"):
         collect(policy_path, CollectConfig("can", n=1), workers=1, out=tmp_path / "x.hdf5")
+
+
+def test_policy_evaluation_keeps_each_variant_it_finished(lift_policy, monkeypatch):
+    import pandas as pd
+
+    from fgbench import pipeline
+    from fgbench.results import results_dir
+
+    real_collect = pipeline.collect
+
+    def collect_then_stop(policy_path, config, workers=None):
+        if config.variant == "ood_position":  # the run is stopped during its second variant
+            raise KeyboardInterrupt
+        return real_collect(policy_path, config, workers=workers)
+
+    monkeypatch.setattr(pipeline, "collect", collect_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.evaluate_policy(lift_policy[1], "lift", "low_dim", ["in_domain", "ood_position"], n=1, workers=1)
+    rows = pd.read_csv(results_dir() / "policies.csv")
+    assert rows[["task", "modality", "variant", "rollouts"]].values.tolist() == [["lift", "low_dim", "in_domain", 1]]
