@@ -268,8 +268,9 @@ def run(
     force: bool = typer.Option(False, help="Re-evaluate detectors even if their results are cached."),
 ) -> None:
     """Run the detection protocol: `fgbench run --task lift --detector failguard`, or the profile's grid with --all."""
+    from fgbench import runlog
     from fgbench.profile import PROFILES
-    from fgbench.protocols.detection import run_detection, summary
+    from fgbench.results import results_dir
     from fgbench.taskspec import MODALITIES
 
     prof = _guard(PROFILES.get, profile)
@@ -282,10 +283,31 @@ def run(
             cells.append((t, mod))
     detectors = detector or list(prof.detectors)
     seed_list = None if seeds is None else list(range(seeds))
-    log = lambda m: console.print(m, highlight=False)  # noqa: E731
+    log_path = runlog.open_log(results_dir() / prof.name / "logs", " ".join(["fgbench", *sys.argv[1:]]))
+    console.print(f"run log: {log_path}", highlight=False)
+
+    def log(message: str) -> None:
+        console.print(message, highlight=False)
+        runlog.logger.info(message)
+
     start = time.perf_counter()
+    try:
+        _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log)
+    finally:
+        runlog.logger.info("finished after %.0f s", time.perf_counter() - start)
+        runlog.close_log(log_path)
+    if all_:
+        log(f"({time.perf_counter() - start:.0f} s in all)")
+
+
+def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> None:
+    from fgbench.protocols.detection import run_detection, summary
+    from fgbench.runlog import stage
+
     for t, mod in cells:
-        path = _guard(run_detection, t, mod, detectors, prof, seeds=seed_list, workers=workers, force=force, log=log)
+        with stage(f"detection {t}/{mod}"):
+            path = _guard(run_detection, t, mod, detectors, prof, seeds=seed_list, workers=workers, force=force,
+                          log=log)
         table = summary(path, t, mod)
         console.print(f"[bold]{t} / {mod}[/] (pooled test set; mean, std over seeds)  -> {path}")
         console.print(table.round(3).to_string(), highlight=False)
@@ -297,17 +319,22 @@ def run(
         from fgbench.results import results_dir
 
         for t, mod in prof.cells(prof.timing_cells):
-            log(f"timing {t}/{mod} -> {_guard(run_timing, t, mod, detectors, prof, seeds=seed_list, workers=workers, log=log)}")
+            with stage(f"timing {t}/{mod}"):
+                path = _guard(run_timing, t, mod, detectors, prof, seeds=seed_list, workers=workers, log=log)
+            log(f"timing {t}/{mod} -> {path}")
         for t, mod in prof.cells(prof.restart_cells):
-            path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof,
-                          seeds=seed_list or list(range(prof.restart_seeds)), workers=workers, force=force, log=log)
+            with stage(f"restart {t}/{mod}"):
+                path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof,
+                              seeds=seed_list or list(range(prof.restart_seeds)), workers=workers, force=force,
+                              log=log)
             log(f"restart {t}/{mod} -> {path}")
         for t, mod in prof.cells(prof.ablation_cells):
-            path = _guard(run_ablation, t, mod, prof, seeds=list(range(prof.ablation_seeds)), workers=workers,
-                          force=force, log=log)
+            with stage(f"ablation {t}/{mod}"):
+                path = _guard(run_ablation, t, mod, prof, seeds=list(range(prof.ablation_seeds)), workers=workers,
+                              force=force, log=log)
             log(f"ablation {t}/{mod} -> {path}")
         board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
-        log(f"leaderboard -> {board}  ({time.perf_counter() - start:.0f} s in all)")
+        log(f"leaderboard -> {board}")
 
 
 @app.command("restart")

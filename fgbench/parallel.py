@@ -34,6 +34,7 @@ from typing import Callable, Sequence, TypeVar
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from fgbench.errors import FgbenchError
+from fgbench.runlog import stage
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -141,7 +142,7 @@ def run_parallel(fn: Callable[[T], R], items: Sequence[T], *, workers: int | Non
     workers = default_workers() if workers is None else workers
     backend, address = get_backend()
     results: list = [None] * len(items)
-    with progress_bar() as bar:
+    with stage(f"{description}: {len(items)} items, {backend} backend, {workers} workers"), progress_bar() as bar:
         job = bar.add_task(description, total=len(items), rate="")
 
         def done(i: int, result) -> None:

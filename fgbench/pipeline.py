@@ -18,6 +18,7 @@ from fgbench.policy import PolicyConfig, train_policy
 from fgbench.provenance import provenance
 from fgbench.results import results_dir, upsert_rows
 from fgbench.rollout import CollectConfig, collect, load_rollouts
+from fgbench.runlog import stage
 from fgbench.taskspec import get_task
 
 # Training defaults per modality; results/policies.csv has what they reach (low_dim, 50 demos: lift
@@ -85,7 +86,8 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
     keys = [*config.obs_keys, *config.image_keys, *(k for k in config.aux_keys if k in in_file)]
     train, valid = load_demos(demos, keys, "train"), load_demos(demos, keys, "valid")
     add_privileged_obs(task, [*train, *valid], config.aux_keys)
-    result = train_policy(config, train, valid, log=log)
+    with stage(f"train policy {task}/{modality} ({config.steps} steps, {len(train)} demos)"):
+        result = train_policy(config, train, valid, log=log)
     result.policy.save(path, extra={
         "demos": str(demos), "demos_hash": cache.file_hash(demos), "n_demos": n_demos,
         "train_loss": result.train_loss, "valid_loss": result.valid_loss, "train_seconds": result.seconds,

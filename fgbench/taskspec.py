@@ -12,6 +12,7 @@ the file defines it itself.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tomllib
@@ -112,6 +113,12 @@ class VariantSpec:
         """Changes only how things look (materials, textures): a low-dim policy's observations, and
         so its rollouts, are bit-identical to in-domain ones with the same seeds."""
         return bool(self.materials) and not (self.placements or self.env_name or self.env_kwargs)
+
+    @property
+    def dynamics(self) -> tuple:
+        """Everything the variant changes except appearance. Two variants with equal `dynamics` give
+        bit-identical low-dim rollouts for the same seeds (lift's ood_all and ood_position do)."""
+        return (self.env_name, json.dumps(self.env_kwargs, sort_keys=True), self.placements)
 
     @classmethod
     def parse(cls, where: str, name: str, table: dict) -> "VariantSpec":

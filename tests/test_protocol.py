@@ -108,6 +108,11 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
                                 env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     assert "fitting 9 detector x seed pairs" in result.output
+    # the run log says where the time went: policy training, each rollout set, the fits
+    (log,) = (tmp_path / "results" / "smoke" / "logs").glob("run-*.log")
+    logged = log.read_text()
+    assert "done  train policy lift/low_dim" in logged and "done  detection lift/low_dim (" in logged
+    assert "fitting 9 detector x seed pairs" in logged and "finished after" in logged
     df = pd.read_csv(tmp_path / "results" / "smoke" / "detection.csv")
     ran = {"failguard", "deep_svdd", "lstm_ed", "simplenet", "mahalanobis", "knn", "episode_length", "random"}
     assert set(df.detector) == ran | {"anomalyclip"}
@@ -119,9 +124,12 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     assert df[df.metric == "insufficient"].empty and df.insufficient.dropna().astype(bool).any()  # smoke is tiny
     conds = {p.replace("_within", "") for p in df.pool if p.endswith("_within")}
     assert {"in_domain", "ood_far_position", "in_domain+action_noise", "in_domain+displace_object"} <= conds
-    skipped = df[df.metric == "condition_skipped"]  # appearance-only variants: copies of in_domain for low_dim
-    assert {"ood_material_within", "ood_texture_within"} == set(skipped.pool) and "ood_texture_within" not in set(
-        df[df.metric == "auroc"].pool)
+    # variants that add only appearance to an earlier condition: copies of its rollouts for low_dim
+    skipped = df[df.metric == "condition_skipped"].drop_duplicates("pool").set_index("pool").reason
+    assert set(skipped.index) == {"ood_material_within", "ood_texture_within", "ood_all_within"}
+    assert "in_domain only in appearance" in skipped["ood_texture_within"]
+    assert "ood_position only in appearance" in skipped["ood_all_within"]
+    assert not {"ood_texture_within", "ood_all_within"} & set(df[df.metric == "auroc"].pool)
     # every undefined metric says why
     undefined = df[df.value.isna() & (df.metric != "not_run")]
     assert undefined.reason.notna().all() and (undefined.reason.astype(str).str.len() > 0).all()

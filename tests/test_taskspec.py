@@ -153,3 +153,8 @@ def test_appearance_only_variants_are_marked():
     assert not any(lift.variant(v).appearance_only for v in ("in_domain", "ood_position", "ood_all"))
     assert get_task("transport").variant("ood_texture").appearance_only
     assert not get_task("can").variant("ood_object").appearance_only
+    # lift's ood_all adds only appearance to ood_position: its low-dim rollouts would be copies
+    dyn = {v: lift.variant(v).dynamics for v in lift.variants}
+    assert dyn["ood_all"] == dyn["ood_position"] != dyn["in_domain"] == dyn["ood_texture"] == dyn["ood_material"]
+    square = get_task("square")
+    assert len({square.variant(v).dynamics for v in ("ood_all", "ood_position", "ood_nut_shape")}) == 3

@@ -70,13 +70,17 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
     files, loaded = {}, {}
     plan = [("train", IN_DOMAIN, None, profile.train_rollouts), ("calib", IN_DOMAIN, None, profile.calib_rollouts)]
     skipped = {}
+    planned = {}  # (what a low-dim policy sees, disturbance) -> the condition that collects it
     for c in spec.conditions if include_test else ():
         variant, disturbance = spec.split_condition(c)
-        if modality == "low_dim" and not common["record_frames"] and spec.variant(variant).appearance_only:
-            # same seeds, same observations: these rollouts would be copies of the in-domain ones
-            skipped[c] = ("changes only appearance: a low_dim policy's rollouts are identical to in_domain's "
-                          "(record_frames = true keeps it, for image detectors)")
-            continue
+        if modality == "low_dim" and not common["record_frames"]:
+            # Same seeds, same observations: a variant that differs from an earlier condition only in
+            # appearance would copy its rollouts and count each outcome twice in the pooled set.
+            same_as = planned.setdefault((spec.variant(variant).dynamics, disturbance), c)
+            if same_as != c:
+                skipped[c] = (f"differs from {same_as} only in appearance: a low_dim policy's rollouts are "
+                              f"identical to {same_as}'s (record_frames = true keeps it, for image detectors)")
+                continue
         plan.append(("test", variant, disturbance, profile.test_rollouts))
     for split, variant, disturbance, n in plan:
         config = CollectConfig(task, modality, variant, n=n, seed=SEED_BASE[split], disturbance=disturbance, **common)
