@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -45,6 +46,9 @@ def main(
     git_commit()
     for path in task_file:
         _guard(load_task_file, path)
+    if task_file:  # worker processes load the built-in tasks afresh: tell them about these files too
+        extra = [str(p.resolve()) for p in task_file]
+        os.environ["FGBENCH_TASK_FILES"] = os.pathsep.join(filter(None, [os.environ.get("FGBENCH_TASK_FILES"), *extra]))
     from fgbench.parallel import set_backend
 
     _guard(set_backend, backend or ("ray" if address else None), address)  # neither: FGBENCH_BACKEND decides

@@ -39,7 +39,8 @@ class Registry(Generic[T]):
 
         return decorate
 
-    def _ensure_loaded(self) -> None:
+    def ensure_loaded(self) -> None:
+        """Register the built-ins and plug-ins now (they are otherwise loaded on first use)."""
         if self._loaded:
             return
         self._loaded = True
@@ -60,18 +61,18 @@ class Registry(Generic[T]):
                     self.add(ep.name, obj)
 
     def get(self, name: str) -> T:
-        self._ensure_loaded()
+        self.ensure_loaded()
         try:
             return self._items[name]
         except KeyError:
             raise UnknownNameError(self.kind, name, self._items) from None
 
     def names(self) -> list[str]:
-        self._ensure_loaded()
+        self.ensure_loaded()
         return sorted(self._items)
 
     def __contains__(self, name: str) -> bool:
-        self._ensure_loaded()
+        self.ensure_loaded()
         return name in self._items
 
     def __iter__(self) -> Iterator[str]:

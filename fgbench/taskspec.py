@@ -358,6 +358,8 @@ def load_task_file(path: str | os.PathLike) -> TaskSpec:
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"task file {str(path)!r} is not valid TOML: {exc}") from exc
     spec = TaskSpec.parse(table, source=str(path))
+    # Built-ins first: loaded lazily afterwards, they would silently undo a file that overrides one.
+    TASKS.ensure_loaded()
     TASKS.add(spec.name, spec, replace=True)
     return spec
 

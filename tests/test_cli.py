@@ -1,3 +1,6 @@
+import os
+from pathlib import Path
+
 from typer.testing import CliRunner
 
 from fgbench.cli import app
@@ -59,6 +62,20 @@ obs_keys = ["object"]
     assert result.exit_code == 0 and "my_task" in result.output
     result = runner.invoke(app, ["--task-file", str(tmp_path / "missing.toml"), "list", "tasks"])
     assert result.exit_code == 2 and "does not exist" in result.output
+
+
+def test_a_task_file_overrides_a_built_in_task_here_and_in_worker_processes(tmp_path, fresh_task_registry,
+                                                                            monkeypatch):
+    from fgbench.taskspec import get_task
+
+    monkeypatch.delenv("FGBENCH_TASK_FILES", raising=False)  # the CLI sets it; restored after the test
+    original = (Path(__file__).parent.parent / "tasks" / "lift.toml").read_text()
+    path = tmp_path / "lift.toml"
+    path.write_text(original.replace("post_success_steps = 40", "post_success_steps = 40\nn = 100"))
+    result = runner.invoke(app, ["--task-file", str(path), "list", "tasks"])
+    assert result.exit_code == 0, result.output
+    assert get_task("lift").demos["n"] == 100  # not undone when the built-ins load later
+    assert os.environ["FGBENCH_TASK_FILES"] == str(path.resolve())  # spawned workers load it too
 
 
 def test_demos_import_reports_what_is_wrong(tmp_path):
