@@ -1,7 +1,7 @@
 """The run log: one timestamped line per stage (start, end, seconds), in a file beside the results
 (`results/<profile>/logs/run-<UTC time>.log`), so a long run says afterwards where its time went.
-Stages mark themselves with `stage(...)`; the CLI opens the file. Without an open log, nothing is
-written or printed (the logger's level stays below INFO)."""
+Stages mark themselves with `stage(...)`; the CLI opens the file. Without an open log the lines go
+nowhere (INFO is below the root logger's default level)."""
 
 from __future__ import annotations
 
@@ -31,6 +31,8 @@ def close_log(path: Path) -> None:
         if isinstance(handler, logging.FileHandler) and Path(handler.baseFilename) == Path(path).resolve():
             logger.removeHandler(handler)
             handler.close()
+    if not logger.handlers:
+        logger.setLevel(logging.NOTSET)
 
 
 @contextlib.contextmanager
