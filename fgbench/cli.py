@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -272,9 +273,7 @@ def run(
     force: bool = typer.Option(False, help="Re-evaluate detectors even if their results are cached."),
 ) -> None:
     """Run the detection protocol: `fgbench run --task lift --detector failguard`, or the profile's grid with --all."""
-    from fgbench import runlog
     from fgbench.profile import PROFILES
-    from fgbench.results import results_dir
     from fgbench.taskspec import MODALITIES
 
     prof = _guard(PROFILES.get, profile)
@@ -287,21 +286,35 @@ def run(
             cells.append((t, mod))
     detectors = detector or list(prof.detectors)
     seed_list = None if seeds is None else list(range(seeds))
-    log_path = runlog.open_log(results_dir() / prof.name / "logs", " ".join(["fgbench", *sys.argv[1:]]))
-    console.print(f"run log: {log_path}", highlight=False)
+    start = time.perf_counter()
+    with _run_log(prof.name):
+        _run_cells(cells, detectors, prof, seed_list, workers, force, all_, _log)
+    if all_:
+        console.print(f"({time.perf_counter() - start:.0f} s in all)", highlight=False)
 
-    def log(message: str) -> None:
-        console.print(message, highlight=False)
-        runlog.logger.info(message)
 
+@contextlib.contextmanager
+def _run_log(profile_name: str):
+    """This command's run log (fgbench.runlog): where its time went, stage by stage."""
+    from fgbench import runlog
+    from fgbench.results import results_dir
+
+    path = runlog.open_log(results_dir() / profile_name / "logs", " ".join(["fgbench", *sys.argv[1:]]))
+    console.print(f"run log: {path}", highlight=False)
     start = time.perf_counter()
     try:
-        _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log)
+        yield path
     finally:
         runlog.logger.info("finished after %.0f s", time.perf_counter() - start)
-        runlog.close_log(log_path)
-    if all_:
-        log(f"({time.perf_counter() - start:.0f} s in all)")
+        runlog.close_log(path)
+
+
+def _log(message: str) -> None:
+    """Progress messages: on the console, and in the run log when one is open."""
+    from fgbench import runlog
+
+    console.print(message, highlight=False)
+    runlog.logger.info(message)
 
 
 def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> None:
@@ -364,10 +377,11 @@ def restart(
     from fgbench.protocols.restart import run_restart, summary
 
     prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
-    path = _guard(run_restart, task, modality, detector or ["failguard"], prof,
-                  seeds=None if seeds is None else list(range(seeds)), settings=setting or ["paper"],
-                  episodes=episodes, p=p_disturb, max_restarts=max_restarts, workers=workers, force=force,
-                  log=lambda m: console.print(m, highlight=False))
+    with _run_log(prof.name):
+        path = _guard(run_restart, task, modality, detector or ["failguard"], prof,
+                      seeds=None if seeds is None else list(range(seeds)), settings=setting or ["paper"],
+                      episodes=episodes, p=p_disturb, max_restarts=max_restarts, workers=workers, force=force,
+                      log=_log)
     console.print(f"[bold]{task} / {modality}[/] restart (mean over seeds)  -> {path}")
     console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
 
@@ -393,9 +407,10 @@ def timing(
     from fgbench.protocols.timing import run_timing, summary
 
     prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
-    path = _guard(run_timing, task, modality, detector or list(prof.detectors), prof,
-                  seeds=None if seeds is None else list(range(seeds)), shift=shift, slip=slip or None, n=n,
-                  within=recover_within, workers=workers, log=lambda m: console.print(m, highlight=False))
+    with _run_log(prof.name):
+        path = _guard(run_timing, task, modality, detector or list(prof.detectors), prof,
+                      seeds=None if seeds is None else list(range(seeds)), shift=shift, slip=slip or None, n=n,
+                      within=recover_within, workers=workers, log=_log)
     console.print(f"[bold]{task} / {modality}[/] timing (shift: failed rollouts; slip: recovered ones)  -> {path}")
     console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
 
@@ -417,9 +432,9 @@ def ablate(
     from fgbench.protocols.ablation import run_ablation
 
     prof = _guard(PROFILES.get, profile)
-    path = _guard(run_ablation, task, modality, prof, ablations=ablation,
-                  seeds=None if seeds is None else list(range(seeds)), workers=workers, force=force,
-                  log=lambda m: console.print(m, highlight=False))
+    with _run_log(prof.name):
+        path = _guard(run_ablation, task, modality, prof, ablations=ablation,
+                      seeds=None if seeds is None else list(range(seeds)), workers=workers, force=force, log=_log)
     df = pd.read_csv(path)
     df = df[(df.task == task) & (df.modality == modality) & (df.pool == "pooled") & df.metric.isin(["auroc", "auprc"])]
     table = df.groupby(["ablation", "metric"])["value"].agg(["mean", "std"]).unstack("metric")

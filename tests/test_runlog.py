@@ -22,3 +22,17 @@ def test_stages_are_logged_with_their_seconds_and_failures_marked(tmp_path):
     assert "done  rollouts lift/low_dim (" in lines[2] and lines[2].endswith(" s)")
     assert "FAILED train policy lift/low_dim after" in lines[4] and lines[4].endswith("bad demos")
     assert len(lines) == 5 and not runlog.logger.handlers
+
+
+def test_protocol_commands_write_a_run_log_even_when_they_fail(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from fgbench.cli import app
+
+    monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path))
+    for command in ("timing", "restart", "ablate"):
+        result = CliRunner().invoke(app, [command, "--task", "no_such_task"])
+        assert result.exit_code == 2 and "no_such_task" in result.output
+    logs = sorted((tmp_path / "default" / "logs").glob("run-*.log"))
+    assert len(logs) == 3 and all("finished after" in p.read_text() for p in logs)
+    assert not runlog.logger.handlers  # each command closed its log
