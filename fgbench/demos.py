@@ -16,6 +16,12 @@ expert's action plus seeded Gaussian noise on its pose dims (the gripper dim is 
 the demo records the expert's clean action, so the demos visit states slightly off the expert's
 path and label them with the expert's correction. The default `None` means the task's own default
 (`[demos] action_noise` in its task file, 0 when absent).
+
+Gripper delay, `DemoConfig.gripper_delay` (the same idea for the gripper dim): each change of the
+expert's gripper command reaches the fingers a seeded 0..gripper_delay steps late, while the demo
+records the command on time. A scripted expert closes at one crisp state, so without it each demo
+holds a single "fingers open, at the grasp, close now" step, and BC policies stalled there with
+open fingers; the delay adds a few such steps per demo, all labelled with the expert's command.
 """
 
 from __future__ import annotations
@@ -57,15 +63,20 @@ class DemoConfig:
     # steps recorded after the first success; None = the task file's `[demos] post_success_steps`,
     # else POST_SUCCESS_STEPS
     post_success_steps: int | None = None
+    # most steps a gripper command change is executed late (the recorded action stays on time);
+    # None = the task file's `[demos] gripper_delay`, else 0
+    gripper_delay: int | None = None
 
     def resolved(self) -> "DemoConfig":
-        """The same config with `action_noise`, `post_success_steps` and `max_attempts_factor`
-        taken from the task file where they are None."""
+        """The same config with `action_noise`, `gripper_delay`, `post_success_steps` and
+        `max_attempts_factor` taken from the task file where they are None."""
         task_demos = get_task(self.task).demos
         if self.max_attempts_factor is None:
             self = replace(self, max_attempts_factor=int(task_demos.get("max_attempts_factor", 3)))
         if self.action_noise is None:
             self = replace(self, action_noise=float(task_demos.get("action_noise", 0.0)))
+        if self.gripper_delay is None:
+            self = replace(self, gripper_delay=int(task_demos.get("gripper_delay", 0)))
         if self.post_success_steps is None:
             self = replace(self, post_success_steps=int(task_demos.get("post_success_steps", POST_SUCCESS_STEPS)))
         return self
@@ -81,7 +92,7 @@ class DemoConfig:
 
 
 # Fields added to DemoConfig after demos were first cached, with their no-op values.
-_ADDED_FIELDS = {"action_noise": 0.0, "post_success_steps": POST_SUCCESS_STEPS}
+_ADDED_FIELDS = {"action_noise": 0.0, "post_success_steps": POST_SUCCESS_STEPS, "gripper_delay": 0}
 
 # The gripper dim of each 7-d OSC_POSE arm action gets no noise (a flicker of the fingers would
 # drop the object rather than teach a recovery).
@@ -91,6 +102,34 @@ ARM_DIMS = 7
 def noise_mask(action_dim: int) -> np.ndarray:
     """True for the pose dims (per arm: 3 position, 3 rotation), False for each arm's gripper dim."""
     return np.arange(action_dim) % ARM_DIMS != ARM_DIMS - 1
+
+
+class GripperDelay:
+    """Executes each change of the gripper commands `dims` a seeded 0..max_steps steps late."""
+
+    def __init__(self, dims: np.ndarray, max_steps: int, rng: np.random.Generator):
+        self.dims, self.max_steps, self.rng = dims, max_steps, rng
+        self.executed: np.ndarray | None = None  # the command the fingers are getting
+        self.wait = np.full(len(dims), -1)  # steps left before a pending change; -1 = none pending
+
+    def __call__(self, action: np.ndarray, executed: np.ndarray) -> np.ndarray:
+        command = action[self.dims]
+        if self.executed is None:
+            self.executed = command.copy()
+        for i in range(len(self.dims)):
+            if np.sign(command[i]) == np.sign(self.executed[i]):
+                self.wait[i] = -1  # nothing to change (or the expert changed its mind)
+                self.executed[i] = command[i]
+                continue
+            if self.wait[i] < 0:
+                self.wait[i] = self.rng.integers(0, self.max_steps + 1)
+            if self.wait[i] == 0:
+                self.executed[i], self.wait[i] = command[i], -1
+            else:
+                self.wait[i] -= 1
+        out = executed.copy()
+        out[self.dims] = self.executed
+        return out
 
 
 _ENVS: dict[EnvConfig, TaskEnv] = {}
@@ -103,18 +142,22 @@ def _worker_env(config: EnvConfig) -> TaskEnv:
 
 
 def run_expert_episode(job: tuple) -> tuple[int, Episode | None, float]:
-    """One seeded expert episode, job = (env config, seed[, action noise std[, post-success steps]]);
-    returns (seed, episode if it succeeded else None, seconds). With noise, the executed action is
-    the expert's plus seeded Gaussian noise on the pose dims, and the recorded action is the expert's own."""
+    """One seeded expert episode, job = (env config, seed[, action noise std[, post-success steps
+    [, gripper delay]]]); returns (seed, episode if it succeeded else None, seconds). With noise or
+    delay, the executed action is the expert's plus seeded Gaussian noise on the pose dims, with
+    gripper changes late, and the recorded action is the expert's own."""
     config, seed, *rest = job
     noise = float(rest[0]) if rest else 0.0
     post_success_steps = int(rest[1]) if len(rest) > 1 else POST_SUCCESS_STEPS
+    gripper_delay = int(rest[2]) if len(rest) > 2 else 0
     start = time.perf_counter()
     env = _worker_env(config)
     obs = env.reset(seed)
     expert = get_expert(config.task)(env.env)
     noise_rng = np.random.default_rng([seed, 2])  # independent of the env's rng and the rollouts' noise
     mask = noise_mask(env.action_dim)
+    delay = GripperDelay(np.flatnonzero(~mask), gripper_delay, np.random.default_rng([seed, 3])) \
+        if gripper_delay > 0 else None
     keys = list(obs)
     record = {k: [] for k in keys}
     actions, rewards, states, nexts = [], [], [], {k: [] for k in keys}
@@ -127,6 +170,8 @@ def run_expert_episode(job: tuple) -> tuple[int, Episode | None, float]:
         executed = action
         if noise > 0:
             executed = np.clip(action + mask * noise_rng.normal(0.0, noise, action.shape), -1.0, 1.0)
+        if delay is not None:
+            executed = delay(action, executed)
         obs, reward, success = env.step(executed)
         for k in keys:
             nexts[k].append(obs[k])
@@ -195,7 +240,8 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
         chunk = min(max_attempts - len(done), ATTEMPT_CHUNK,
                     max(2, int(np.ceil((config.n - n_successes()) / max(rate, 0.2)))))
         first = DEMO_SEED_OFFSET + len(done)
-        jobs = [(env_config, s, config.action_noise, config.post_success_steps) for s in range(first, first + chunk)]
+        jobs = [(env_config, s, config.action_noise, config.post_success_steps, config.gripper_delay)
+                for s in range(first, first + chunk)]
         results = run_parallel(run_expert_episode, jobs, workers=workers,
                                description=f"demos {config.task}/{config.modality} ({n_successes()}/{config.n} kept)")
         with atomic_path(store / f"seeds-{first:09d}-{first + chunk - 1:09d}.pkl") as tmp:
@@ -234,6 +280,8 @@ def attempts_dir(config: DemoConfig) -> Path:
     by how many demos are wanted, so any `n` reuses them."""
     c = config.resolved()
     decides = {k: getattr(c, k) for k in ("task", "variant", "modality", "action_noise", "post_success_steps")}
+    if c.gripper_delay:  # absent at 0, so attempts checkpointed before the field existed keep their key
+        decides["gripper_delay"] = c.gripper_delay
     return cache.artifact_path("demos", f"{c.task}-{c.modality}-attempts", decides, _expert_version(c.task), suffix="")
 
 

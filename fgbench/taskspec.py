@@ -224,7 +224,7 @@ class TaskSpec:
     disturbances: dict[str, DisturbanceSpec] = field(default_factory=dict)
     frame_camera: str = "agentview"  # the camera whose frames image-based detectors see
     source: str = ""
-    demos: dict = field(default_factory=dict)  # [demos]: this task's demo count (n), action_noise, post_success_steps, max_attempts_factor
+    demos: dict = field(default_factory=dict)  # [demos]: this task's demo count (n), action_noise, gripper_delay, post_success_steps, max_attempts_factor
     policy: dict = field(default_factory=dict)  # [policy.<modality>]: PolicyConfig defaults of this task
 
     def disturbance(self, name: str) -> DisturbanceSpec:
@@ -312,7 +312,11 @@ class TaskSpec:
             variants[var_name] = VariantSpec.compose(vwhere, var_name, parts, str(var.get("description", "")))
 
         demos = dict(table.get("demos", {}))
-        _check_keys(f"{where}.demos", demos, {"action_noise", "n", "post_success_steps", "max_attempts_factor"})
+        _check_keys(f"{where}.demos", demos, {"action_noise", "gripper_delay", "n", "post_success_steps",
+                                               "max_attempts_factor"})
+        delay = demos.get("gripper_delay", 0)
+        if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0:
+            raise SpecError(f"{where}.demos.gripper_delay must be an integer >= 0 (steps), got {delay!r}")
         if not isinstance(demos.get("action_noise", 0.0), (int, float)) or demos.get("action_noise", 0.0) < 0:
             raise SpecError(f"{where}.demos.action_noise must be a number >= 0, got {demos['action_noise']!r}")
         for key in ("n", "post_success_steps", "max_attempts_factor"):

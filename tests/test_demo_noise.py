@@ -29,7 +29,8 @@ def test_default_cache_keys_are_unchanged(task):
     assert cache.config_hash(DemoConfig(task, post_success_steps=demos.POST_SUCCESS_STEPS).hashed()) \
         == DEMO_CONFIG_HASHES[task]
     # the demo path hashes exactly what it hashed before: the old fields, then the expert's version
-    old_fields = {k: v for k, v in asdict(config.resolved()).items() if k not in ("action_noise", "post_success_steps")}
+    added = ("action_noise", "post_success_steps", "gripper_delay")
+    old_fields = {k: v for k, v in asdict(config.resolved()).items() if k not in added}
     assert old_fields["max_attempts_factor"] == 3  # resolved from the task file's default
     assert demo_path(config) == cache.artifact_path("demos", f"{task}-low_dim", old_fields,
                                                     demos._expert_version(task))
@@ -199,3 +200,42 @@ def test_noisy_demos_are_deterministic_and_differ_from_clean_ones():
     for key in a.obs:
         np.testing.assert_array_equal(a.obs[key], b.obs[key])
     assert len(a.actions) != len(clean.actions) or not np.allclose(a.obs["robot0_eef_pos"], clean.obs["robot0_eef_pos"])
+
+
+def _executed_gripper(commands, max_steps, seed=0):
+    delay = demos.GripperDelay(np.array([6]), max_steps, np.random.default_rng(seed))
+    out = []
+    for c in commands:
+        action = np.array([0.1] * 6 + [c])
+        executed = delay(action, action + 0.5 * np.arange(7) / 7)  # pose dims pass through untouched
+        assert np.allclose(executed[:6], (action + 0.5 * np.arange(7) / 7)[:6])
+        out.append(executed[6])
+    return np.array(out)
+
+
+def test_gripper_delay_executes_each_change_late_by_at_most_its_bound():
+    commands = [-1.0] * 5 + [1.0] * 20 + [-1.0] * 20
+    for seed in range(20):
+        executed = _executed_gripper(commands, max_steps=6, seed=seed)
+        changes = np.flatnonzero(np.diff(np.sign(executed)))
+        assert len(changes) == 2, "each command change is executed exactly once"
+        lags = changes - np.array([4, 24])
+        assert (0 <= lags).all() and (lags <= 6).all(), lags
+    lags = {tuple(np.flatnonzero(np.diff(np.sign(_executed_gripper(commands, 6, s)))) - [4, 24]) for s in range(20)}
+    assert len(lags) > 3, "the lag is drawn per change, not fixed"
+    assert (_executed_gripper(commands, max_steps=0) == np.array(commands)).all()
+
+
+def test_gripper_delay_drops_a_change_the_expert_takes_back():
+    dropped = 0
+    for seed in range(10):
+        executed = _executed_gripper([-1.0, 1.0, -1.0, -1.0, -1.0], max_steps=5, seed=seed)
+        assert (executed[2:] == -1.0).all(), "once taken back, the change is never executed"
+        dropped += executed[1] == -1.0
+    assert dropped > 0, "a one-step blip to 'close' is dropped whenever its lag outlasts it"
+
+
+def test_gripper_delay_keys_the_demos_only_when_on():
+    assert "gripper_delay" not in DemoConfig("can").hashed()
+    assert demo_path(DemoConfig("lift", gripper_delay=3)) != demo_path(DemoConfig("lift", gripper_delay=4))
+    assert demos.attempts_dir(DemoConfig("lift", gripper_delay=3)) != demos.attempts_dir(DemoConfig("lift", gripper_delay=0))
