@@ -22,7 +22,7 @@ from fgbench.runlog import stage
 from fgbench.taskspec import get_task
 
 # Training defaults per modality; results/policies.csv has what they reach (low_dim, 50 demos: lift
-# 0.88, can 0.90 in-domain). Image, 50 demos, 3000 steps of batch 64 on the action loss alone: lift
+# 0.96, can 0.90 in-domain). Image, 50 demos, 3000 steps of batch 64 on the action loss alone: lift
 # 0/50, the arm descended 2-5 cm beside the cube because the conv trunk had not learnt to localise
 # it; can 7/50. With the auxiliary loss on the object's state (fgbench.policy, `aux_keys`): lift
 # 39/50 (6000 steps: 42/50, its task file's default), can 44/50, 11-12 min of training each here.
