@@ -154,8 +154,9 @@ def test_rollout_features_are_the_policy_hidden_state_and_action(short_rollouts)
         with torch.no_grad():
             h = policy.encode(obs).numpy()
             a = policy.decode(torch.as_tensor(h)).numpy()
-        np.testing.assert_allclose(rollout.features[:, :policy.config.hidden_dim], h, atol=1e-5)
-        np.testing.assert_allclose(rollout.features[:, policy.config.hidden_dim:], a, atol=1e-5)
+        # one step at a time there, a batch here: float32 sums in another order differ by a few ulps
+        np.testing.assert_allclose(rollout.features[:, :policy.config.hidden_dim], h, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(rollout.features[:, policy.config.hidden_dim:], a, rtol=1e-5, atol=1e-5)
         assert rollout.frames.shape == (25, 84, 84, 3) and rollout.frames.dtype == np.uint8
         assert rollout.meta["variant"] == "in_domain" and rollout.meta["seed"] in (7, 8)
     from fgbench.hdf5io import read_dataset
