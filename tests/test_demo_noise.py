@@ -102,6 +102,8 @@ def test_none_takes_the_task_files_default(tmp_path, fresh_task_registry):
     ("[demos]\naction_noise = -0.1", ">= 0"),
     ("[demos]\nn = 0", "positive integer"),
     ("[demos]\npost_success_steps = 0", "positive integer"),
+    ("[demos]\ngripper_delay = -1", "integer >= 0"),
+    ("[demos]\ngripper_delay = 1.5", "integer >= 0"),
     ("[policy.image]\nsteps = 3", "not a modality of this task"),
 ])
 def test_malformed_demo_and_policy_tables(tmp_path, extra, message, fresh_task_registry):
@@ -221,7 +223,8 @@ def test_gripper_delay_executes_each_change_late_by_at_most_its_bound():
         assert len(changes) == 2, "each command change is executed exactly once"
         lags = changes - np.array([4, 24])
         assert (0 <= lags).all() and (lags <= 6).all(), lags
-    lags = {tuple(np.flatnonzero(np.diff(np.sign(_executed_gripper(commands, 6, s)))) - [4, 24]) for s in range(20)}
+    lags = {tuple(np.flatnonzero(np.diff(np.sign(_executed_gripper(commands, 6, s)))) - [4, 24])
+            for s in range(20)}
     assert len(lags) > 3, "the lag is drawn per change, not fixed"
     assert (_executed_gripper(commands, max_steps=0) == np.array(commands)).all()
 
@@ -235,7 +238,11 @@ def test_gripper_delay_drops_a_change_the_expert_takes_back():
     assert dropped > 0, "a one-step blip to 'close' is dropped whenever its lag outlasts it"
 
 
-def test_gripper_delay_keys_the_demos_only_when_on():
+def test_gripper_delay_comes_from_the_task_file_and_keys_the_demos_only_when_on():
+    from fgbench.taskspec import get_task
+
+    assert DemoConfig("lift").resolved().gripper_delay == get_task("lift").demos["gripper_delay"] > 0
     assert "gripper_delay" not in DemoConfig("can").hashed()
     assert demo_path(DemoConfig("lift", gripper_delay=3)) != demo_path(DemoConfig("lift", gripper_delay=4))
-    assert demos.attempts_dir(DemoConfig("lift", gripper_delay=3)) != demos.attempts_dir(DemoConfig("lift", gripper_delay=0))
+    assert demos.attempts_dir(DemoConfig("lift", gripper_delay=3)) \
+        != demos.attempts_dir(DemoConfig("lift", gripper_delay=0))
