@@ -27,6 +27,8 @@ import multiprocessing as mp
 import os
 import socket
 import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Sequence, TypeVar
@@ -63,6 +65,23 @@ def single_thread() -> None:
         torch.set_num_threads(1)
     except ImportError:  # pragma: no cover
         pass
+
+
+def _exit_with_parent(parent_pid: int, poll_seconds: float = 1.0) -> None:
+    """End this worker once the process that started it is gone. A driver killed by a signal runs
+    no atexit hooks, and its pool's workers would otherwise finish every queued rollout unseen,
+    holding the cores the next run needs."""
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_seconds)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _init_local_worker(parent_pid: int) -> None:
+    single_thread()
+    _exit_with_parent(parent_pid)
 
 
 @contextlib.contextmanager
@@ -192,7 +211,9 @@ def _local_pool(workers: int) -> ProcessPoolExecutor:
         _close_local_pool()
         # spawn, not fork: MuJoCo's GL contexts and torch's thread pools do not survive a fork.
         ctx = mp.get_context("spawn")
-        _pool.update(key=key, pool=ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=single_thread))
+        _pool.update(key=key, pool=ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                                         initializer=_init_local_worker,
+                                                         initargs=(os.getpid(),)))
     return _pool["pool"]
 
 
