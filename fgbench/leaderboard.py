@@ -281,15 +281,25 @@ def _policies_section(results: Path) -> list[str]:
     if policies.exists():
         p = pd.read_csv(policies)
         rows = [[r.task, r.modality, r.variant, f"{r.successes}/{r.rollouts}", _fmt(r.success_rate, digits=2),
-                 str(r.n_demos), str(r.train_steps), f"{r.train_seconds / 60:.1f}",
+                 str(r.n_demos), str(r.train_steps), _checkpoint(r), f"{r.train_seconds / 60:.1f}",
                  f"{r.rollout_steps_per_s_per_worker:.0f}"]
                 for r in p.sort_values(["task", "modality", "variant"]).itertuples()]
         out += ["### Behaviour-cloning policies (rollouts stop at success)", "",
                 "Training time and rollout speed were measured on the 2-core CPU machine that made the row, "
                 "usually with other jobs running beside it.", "",
-                *_table(["task", "modality", "variant", "successes", "rate", "demos", "train steps",
+                "checkpoint: the last training step, or the step that checkpoint selection picked "
+                "(its in-domain rollouts per candidate step, on seeds disjoint from these).", "",
+                *_table(["task", "modality", "variant", "successes", "rate", "demos", "train steps", "checkpoint",
                          "train min", "rollout steps/s/worker"], rows), ""]
     return (["## Experts and policies", ""] + out) if out else []
+
+
+def _checkpoint(row) -> str:
+    """A policies.csv row's checkpoint: "last", or "step S (selected: step:successes/n ...)"."""
+    step = getattr(row, "selected_step", None)
+    if step is None or pd.isna(step) or step == "":
+        return "last"
+    return f"step {int(step)} (selected: {row.selection_rollouts})"
 
 
 def _provenance(frames: dict[str, pd.DataFrame]) -> list[str]:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from fgbench import cache
 from fgbench.demos import DemoConfig, add_privileged_obs, generate_demos, load_demos
-from fgbench.errors import SpecError
+from fgbench.errors import FgbenchError, SpecError
 from fgbench.hdf5io import validate
 from fgbench.policy import PolicyConfig, train_policy
 from fgbench.provenance import provenance
@@ -25,7 +25,7 @@ from fgbench.taskspec import get_task
 # 0.96, can 0.90 in-domain). Image, 50 demos, 3000 steps of batch 64 on the action loss alone: lift
 # 0/50, the arm descended 2-5 cm beside the cube because the conv trunk had not learnt to localise
 # it; can 7/50. With the auxiliary loss on the object's state (fgbench.policy, `aux_keys`): lift
-# 39/50 (6000 steps: 42/50, its task file's default), can 44/50, 11-12 min of training each here.
+# 39/50 (6000 steps, its task file's default: 36-43/50 over two trainings), can 44/50, 11-12 min of training each here.
 # A task file's [policy.<modality>] table overrides these for its task (square's does, and says
 # why), and a call or a profile overrides both.
 POLICY_DEFAULTS = {
@@ -88,12 +88,66 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
     add_privileged_obs(task, [*train, *valid], config.aux_keys)
     with stage(f"train policy {task}/{modality} ({config.steps} steps, {len(train)} demos)"):
         result = train_policy(config, train, valid, log=log)
-    result.policy.save(path, extra={
+    extra = {
         "demos": str(demos), "demos_hash": cache.file_hash(demos), "n_demos": n_demos,
         "train_loss": result.train_loss, "valid_loss": result.valid_loss, "train_seconds": result.seconds,
         "history": json.dumps(result.history),
-    })
+    }
+    if len(result.candidates) > 1:
+        extra.update(select_checkpoint(result, path, workers=workers, log=log))
+    result.policy.save(path, extra=extra)
     return path
+
+
+SELECTION_SEED = 500_000  # checkpoint selection's rollouts: disjoint from demos, evaluation and protocols
+
+
+def selection_seeds(config: PolicyConfig) -> range:
+    return range(SELECTION_SEED, SELECTION_SEED + config.select_rollouts)
+
+
+def select_checkpoint(result, path: Path, workers: int | None = None, log=None) -> dict:
+    """Roll out each candidate checkpoint of `result` in-domain on the selection seeds and load
+    the most successful into result.policy (ties: the later step). Returns what the checkpoint
+    records about it (its valid_loss replaces the last step's). The candidates' files live beside `path` only while they are rolled out."""
+    import shutil
+    import time
+
+    policy, config = result.policy, result.policy.config
+    seeds = selection_seeds(config)
+    scratch = path.parent / f".{path.stem}.candidates"
+    shutil.rmtree(scratch, ignore_errors=True)
+    scratch.mkdir(parents=True)
+    successes = {}
+    start = time.perf_counter()
+    try:
+        for step in sorted(result.candidates):
+            policy.load_state_dict(result.candidates[step]["state_dict"])
+            candidate = policy.save(scratch / f"step{step}.pt")
+            rollout_config = CollectConfig(config.task, config.modality, "in_domain", n=len(seeds), seed=seeds[0],
+                                           fixed_length=False, record_frames=False)
+            rollouts = load_rollouts(collect(candidate, rollout_config, workers=workers, out=scratch / f"step{step}.hdf5"),
+                                     with_frames=False)
+            successes[step] = sum(r.success for r in rollouts)
+            if log:
+                log(f"checkpoint at step {step}: {successes[step]}/{len(seeds)} selection rollouts succeeded")
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    best = max(successes, key=lambda step: (successes[step], step))
+    policy.load_state_dict(result.candidates[best]["state_dict"])
+    policy.eval()
+    return {"selected_step": best, "valid_loss": result.candidates[best]["valid_loss"], "selection": json.dumps({str(k): v for k, v in successes.items()}),
+            "selection_seeds": f"{seeds[0]}-{seeds[-1]}", "selection_seconds": time.perf_counter() - start}
+
+
+def _selection_summary(extra: dict) -> tuple[object, str]:
+    """(selected step, "step:successes/rollouts ..." over the candidates) of a checkpoint, or
+    ("", "") for one trained without selection."""
+    if "selected_step" not in extra:
+        return "", ""
+    counts = json.loads(extra["selection"])
+    lo, hi = (int(x) for x in extra["selection_seeds"].split("-"))
+    return int(extra["selected_step"]), " ".join(f"{k}:{v}/{hi - lo + 1}" for k, v in counts.items())
 
 
 def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[str] | None = None, n: int = 50,
@@ -105,6 +159,12 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
     spec = get_task(task)
     variants = variants or list(spec.variants)
     policy = load_policy(policy_path)
+    if "selection_seeds" in policy.extra:  # a checkpoint chosen on these seeds is not evaluated on them
+        lo, hi = (int(x) for x in policy.extra["selection_seeds"].split("-"))
+        if seed <= hi and lo <= seed + n - 1:
+            raise FgbenchError(f"evaluation seeds {seed}-{seed + n - 1} overlap the seeds {lo}-{hi} this "
+                               "checkpoint was selected on; evaluate on other seeds")
+    selected_step, selection = _selection_summary(policy.extra)
     rows = []
     for variant in variants:
         config = CollectConfig(task, modality, variant, n=n, seed=seed, fixed_length=False, record_frames=record_frames)
@@ -119,6 +179,7 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
             "policy_hash": cache.file_hash(policy_path), "n_demos": policy.extra.get("n_demos"),
             "train_steps": policy.config.steps, "train_seconds": round(policy.extra.get("train_seconds", 0.0), 1),
             "valid_loss": round(policy.extra.get("valid_loss", float("nan")), 5),
+            "selected_step": selected_step, "selection_rollouts": selection,
             "rollout_steps_per_s_per_worker": round(steps / seconds, 1),
             "policy_config_hash": cache.config_hash(policy.config.hashed()),
             **provenance(),

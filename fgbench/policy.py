@@ -19,6 +19,7 @@ A checkpoint holds config, normalisation statistics and weights in one file.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -53,14 +54,46 @@ class PolicyConfig:
     # privileged low-dim keys predicted from the encoder's input during training only (see above)
     aux_keys: tuple[str, ...] = ()
     aux_weight: float = 1.0  # weight of the auxiliary loss (standardised MSE) beside the action MSE
+    lr_schedule: str = "constant"  # or "cosine": the learning rate decays to 0 over the steps
+    # Checkpoint selection, robomimic's practice: keep the weights of the last `select_candidates`
+    # checkpoints, `select_every` steps apart and ending at the last step, roll each out
+    # `select_rollouts` times in-domain on seeds no evaluation uses (fgbench.pipeline.SELECTION_SEED),
+    # and keep the one that succeeds most. select_every = 0 keeps the last step. Counting back from
+    # the end keeps a task file's selection meaningful when a call overrides `steps`.
+    select_every: int = 0
+    select_candidates: int = 3
+    select_rollouts: int = 20
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise FgbenchError(f"lr_schedule {self.lr_schedule!r} is not one of {LR_SCHEDULES}")
+        for name in ("select_every", "select_candidates", "select_rollouts"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < (0 if name == "select_every" else 1):
+                raise FgbenchError(f"{name} must be an integer >= {0 if name == 'select_every' else 1} (got {value!r})")
 
     def hashed(self) -> dict:
-        """What cache keys hash: every field, except the auxiliary-loss ones while it is off (they
-        were added after policies were cached, and those keep their keys)."""
+        """What cache keys hash: every field, except the ones added after policies were cached
+        while they are off (auxiliary loss, schedule, selection), so those policies keep their keys."""
         d = asdict(self)
         if not self.aux_keys:
             del d["aux_keys"], d["aux_weight"]
+        if self.lr_schedule == "constant":
+            del d["lr_schedule"]
+        if not self.select_every:
+            del d["select_every"], d["select_candidates"], d["select_rollouts"]
         return d
+
+    @property
+    def candidate_steps(self) -> tuple[int, ...]:
+        """The steps whose weights checkpoint selection compares, ascending (always the last one)."""
+        if not self.select_every:
+            return (self.steps,)
+        steps = (self.steps - i * self.select_every for i in range(self.select_candidates))
+        return tuple(sorted(s for s in steps if s >= 1))
+
+
+LR_SCHEDULES = ("constant", "cosine")
 
 
 class SpatialSoftmax(nn.Module):
@@ -223,6 +256,8 @@ class TrainResult:
     valid_loss: float
     seconds: float
     history: list = field(default_factory=list)
+    # step -> {state_dict, valid_loss}: the weights checkpoint selection compares
+    candidates: dict = field(default_factory=dict)
 
 
 def train_policy(config: PolicyConfig, train: list[Episode], valid: list[Episode], log=None) -> TrainResult:
@@ -260,6 +295,9 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
     vdata = {k: torch.as_tensor(_stack(valid, k)) for k in keys} if valid else None
     vactions = torch.as_tensor(np.concatenate([ep.actions for ep in valid]), dtype=torch.float32) if valid else None
     opt = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.steps) \
+        if config.lr_schedule == "cosine" else None
+    candidates = {}
     n = len(actions)
     start = time.perf_counter()
     history = []
@@ -275,6 +313,11 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if schedule:
+            schedule.step()
+        if len(config.candidate_steps) > 1 and step in config.candidate_steps:
+            vloss = _eval_losses(policy, vdata, vactions)["action"] if vdata else float("nan")
+            candidates[step] = {"state_dict": copy.deepcopy(policy.state_dict()), "valid_loss": vloss}
         # `running` tracks the action loss (comparable across configs), not the weighted total
         running = 0.98 * running + 0.02 * losses["action"].item() if step > 1 else losses["action"].item()
         if step % max(1, config.steps // 10) == 0 or step == config.steps:
@@ -288,7 +331,7 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
                     + (f"  valid aux {vlosses['aux']:.3f}" if "aux" in vlosses else ""))
     policy.eval()
     seconds = time.perf_counter() - start
-    return TrainResult(policy, running, history[-1]["valid_loss"], seconds, history)
+    return TrainResult(policy, running, history[-1]["valid_loss"], seconds, history, candidates)
 
 
 @torch.no_grad()

@@ -99,7 +99,7 @@ def _blob_episodes(n_episodes: int, seed: int) -> list:
 
 def test_the_auxiliary_loss_makes_the_keypoints_locate_the_object_and_stays_out_of_the_policy(tmp_path):
     config = policy_config("lift", "image", conv_channels=(8, 8, 8), steps=300, batch_size=32, shift_augment=0,
-                           hidden_dim=16, encoder_sizes=(32,), decoder_sizes=(32,))
+                           hidden_dim=16, encoder_sizes=(32,), decoder_sizes=(32,), lr_schedule="constant")
     torch.set_num_threads(1)
     result = train_policy(config, _blob_episodes(12, 0), _blob_episodes(4, 1))
     # image training flushes denormals (they made it 7x slower) and gives the process back unflushed
@@ -199,3 +199,79 @@ def test_policy_evaluation_keeps_each_variant_it_finished(lift_policy, monkeypat
         pipeline.evaluate_policy(lift_policy[1], "lift", "low_dim", ["in_domain", "ood_position"], n=1, workers=1)
     rows = pd.read_csv(results_dir() / "policies.csv")
     assert rows[["task", "modality", "variant", "rollouts"]].values.tolist() == [["lift", "low_dim", "in_domain", 1]]
+
+
+def test_policy_config_rejects_bad_schedules_and_selection_and_keeps_old_cache_keys():
+    with pytest.raises(FgbenchError, match="lr_schedule"):
+        policy_config("lift", "low_dim", lr_schedule="linear")
+    with pytest.raises(FgbenchError, match="select_every must be an integer >= 0"):
+        policy_config("lift", "low_dim", select_every=-100)
+    with pytest.raises(FgbenchError, match="select_rollouts"):
+        policy_config("lift", "low_dim", select_every=100, select_rollouts=0)
+    # policies cached before these options existed keep their keys while the options are off
+    plain = policy_config("lift", "low_dim").hashed()
+    assert not {"lr_schedule", "select_every", "select_candidates", "select_rollouts"} & set(plain)
+    assert policy_config("lift", "low_dim", lr_schedule="cosine").hashed()["lr_schedule"] == "cosine"
+    # candidates count back from the last step, so a shorter run keeps only the ones it reaches
+    assert policy_config("lift", "image").candidate_steps == (4000, 5000, 6000)  # lift's task file
+    assert policy_config("lift", "image", steps=1500).candidate_steps == (500, 1500)
+    assert policy_config("lift", "image", steps=300).candidate_steps == (300,)
+
+
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_training_keeps_candidate_weights_and_the_cosine_schedule_ends_near_zero(lift_demos, schedule):
+    path, _ = lift_demos
+    config = policy_config("lift", "low_dim", steps=40, batch_size=32, select_every=1, select_candidates=2,
+                           lr_schedule=schedule)
+    result = train_policy(config, load_demos(path, KEYS, "train"), [])
+    assert sorted(result.candidates) == [39, 40]
+    final, before = result.policy.state_dict(), result.candidates[39]["state_dict"]
+    assert all(torch.equal(final[k], v) for k, v in result.candidates[40]["state_dict"].items())
+    # the last step's update: Adam moves weights by ~lr, and cosine's lr at the last step is ~lr/160
+    moved = max((final[k] - v).abs().max().item() for k, v in before.items())
+    assert (moved < 1e-4) if schedule == "cosine" else (moved > 3e-4)
+
+
+def test_checkpoint_selection_keeps_the_most_successful_candidate_and_guards_its_seeds(lift_demos, monkeypatch):
+    """Selection rolls out every candidate on the selection seeds (real rollouts here), keeps the
+    best, records it in the checkpoint and the policies table, and refuses evaluation on its seeds."""
+    import json
+
+    import pandas as pd
+
+    from fgbench import pipeline
+    from fgbench.results import results_dir
+
+    calls = []
+    real_load = pipeline.load_rollouts
+
+    def rigged(path, with_frames=True):  # the step-50 candidate "succeeds" once; the rollouts are real
+        rollouts = real_load(path, with_frames=with_frames)
+        calls.append((path.name, [r.meta["seed"] for r in rollouts], len(rollouts[0])))
+        for r in rollouts:
+            r.success = path.name == "step50.hdf5"
+        return rollouts
+
+    monkeypatch.setattr(pipeline, "load_rollouts", rigged)
+    monkeypatch.setattr(pipeline, "ensure_demos", lambda *a, **k: lift_demos[0])
+    path = pipeline.ensure_policy("lift", "low_dim", n_demos=3, workers=1, steps=100, batch_size=32,
+                                  select_every=50, select_rollouts=1)
+    assert calls == [("step50.hdf5", [500_000], calls[0][2]), ("step100.hdf5", [500_000], calls[1][2])]
+    assert not any(p.name.startswith(".") for p in path.parent.iterdir())  # the candidates' scratch is gone
+    policy = load_policy(path)
+    assert policy.extra["selected_step"] == 50 and policy.extra["selection_seeds"] == "500000-500000"
+    history = {h["step"]: h["valid_loss"] for h in json.loads(policy.extra["history"])}
+    assert policy.extra["valid_loss"] == history[50] != history[100]  # the selected weights' loss
+
+    # the saved weights are the step-50 candidate's: retraining to step 50 alone reproduces them
+    config = policy_config("lift", "low_dim", steps=50, batch_size=32)
+    early = train_policy(config, load_demos(lift_demos[0], KEYS, "train"), load_demos(lift_demos[0], KEYS, "valid"))
+    assert all(torch.equal(early.policy.state_dict()[k], v) for k, v in policy.state_dict().items())
+
+    with pytest.raises(FgbenchError, match="overlap the seeds 500000-500000"):
+        pipeline.evaluate_policy(path, "lift", "low_dim", ["in_domain"], n=1, seed=500_000, workers=1)
+    monkeypatch.setattr(pipeline, "load_rollouts", real_load)
+    pipeline.evaluate_policy(path, "lift", "low_dim", ["in_domain"], n=1, workers=1)
+    table = pd.read_csv(results_dir() / "policies.csv")
+    row = table[(table.task == "lift") & (table.modality == "low_dim") & (table.variant == "in_domain")].iloc[0]
+    assert row.selected_step == 50 and row.selection_rollouts == "50:1/1 100:0/1"
