@@ -1,6 +1,8 @@
 """Restart protocol: attempt bookkeeping on a fake env/policy/monitor (no MuJoCo), then one small real run."""
 
+import dataclasses
 import json
+import math
 
 import numpy as np
 import pandas as pd
@@ -272,16 +274,23 @@ def test_restart_and_timing_smoke_runs_end_to_end(tmp_path, monkeypatch):
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 0 and "restart mahalanobis seed 0" not in again.output
 
-    # stops on the real env: a tau low enough to fire, in this process (the worker function itself);
-    # MuJoCo re-runs of a stopped attempt replay it exactly, so false stops are measured on the same run
-    from fgbench.protocols.restart import RestartJob, load_detector_payload, restart_job
+    # stops on the real env, in this process (the worker function itself); MuJoCo re-runs of a
+    # stopped attempt replay it exactly, so false stops are measured on the same run. tau comes from
+    # the episode's own unmonitored first attempt (the same seed replays it), below its peak so the
+    # monitor must fire: a tau from the smoke policy's few calibration successes may never be reached
+    # in 40 steps (it was not, with one success).
+    from fgbench.protocols.restart import RestartJob, restart_job
 
     det_path = next((tmp_path / "cache" / "detectors").glob("lift-low_dim-mahalanobis-s0-*.pkl"))
-    payload = load_detector_payload(det_path)
-    tau = float(np.quantile(payload["calib_scores"], 0.5)) if len(payload["calib_scores"]) else 1e-9
     policy = next((tmp_path / "cache" / "policies").glob("lift-low_dim-*.pt"))
-    job = RestartJob(str(policy), str(det_path), "lift", "low_dim", 40_001, ("paper", "strict"), tau, 40, p=1.0)
-    paper, strict = restart_job(job)
+    job = RestartJob(str(policy), str(det_path), "lift", "low_dim", 40_001, ("paper", "strict"), math.inf, 40, p=1.0)
+    unmonitored, _ = restart_job(job)
+    assert unmonitored["stops"] == 0 and unmonitored["n_attempts"] == 1
+    scores = np.asarray(unmonitored["attempts"][0]["scores"], dtype=float)
+    assert scores.max() > np.median(scores)  # a score that varies over the attempt
+    tau = float(np.median(scores) + scores.max()) / 2
+    paper, strict = restart_job(dataclasses.replace(job, tau=tau))
+    assert paper["attempts"][0]["scores"] == unmonitored["attempts"][0]["scores"][:len(paper["attempts"][0]["scores"])]
     for ep in (paper, strict):
         assert ep["stops"] >= 1 and ep["replay_mismatches"] == 0
         assert all(a["stopped"] for a in ep["attempts"][:-1])  # only an alarm restarts
