@@ -15,7 +15,7 @@ from fgbench.demos import DemoConfig, add_privileged_obs, generate_demos, load_d
 from fgbench.errors import FgbenchError, SpecError
 from fgbench.hdf5io import validate
 from fgbench.policy import PolicyConfig, train_policy
-from fgbench.provenance import provenance
+from fgbench.provenance import cpu, provenance
 from fgbench.results import results_dir, upsert_rows
 from fgbench.rollout import CollectConfig, collect, load_rollouts
 from fgbench.runlog import stage
@@ -91,6 +91,8 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
     extra = {
         "demos": str(demos), "demos_hash": cache.file_hash(demos), "n_demos": n_demos,
         "train_loss": result.train_loss, "valid_loss": result.valid_loss, "train_seconds": result.seconds,
+        # a training's floats repeat on the same CPU at the same torch thread count, not across either
+        "train_threads": result.threads, "train_cpu": cpu(),
         "history": json.dumps(result.history),
     }
     if len(result.candidates) > 1:
@@ -142,9 +144,9 @@ def select_checkpoint(result, path: Path, workers: int | None = None, log=None) 
 
 def _selection_summary(extra: dict) -> tuple[object, str]:
     """(selected step, "step:successes/rollouts ..." over the candidates) of a checkpoint, or
-    ("", "") for one trained without selection."""
+    (None, "") for one trained without selection."""
     if "selected_step" not in extra:
-        return "", ""
+        return None, ""
     counts = json.loads(extra["selection"])
     lo, hi = (int(x) for x in extra["selection_seeds"].split("-"))
     return int(extra["selected_step"]), " ".join(f"{k}:{v}/{hi - lo + 1}" for k, v in counts.items())
@@ -180,6 +182,7 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
             "train_steps": policy.config.steps, "train_seconds": round(policy.extra.get("train_seconds", 0.0), 1),
             "valid_loss": round(policy.extra.get("valid_loss", float("nan")), 5),
             "selected_step": selected_step, "selection_rollouts": selection,
+            "train_threads": policy.extra.get("train_threads"), "train_cpu": policy.extra.get("train_cpu", ""),
             "rollout_steps_per_s_per_worker": round(steps / seconds, 1),
             "policy_config_hash": cache.config_hash(policy.config.hashed()),
             **provenance(),

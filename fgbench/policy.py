@@ -258,6 +258,7 @@ class TrainResult:
     history: list = field(default_factory=list)
     # step -> {state_dict, valid_loss}: the weights checkpoint selection compares
     candidates: dict = field(default_factory=dict)
+    threads: int = 1  # torch's intra-op threads during training
 
 
 def train_policy(config: PolicyConfig, train: list[Episode], valid: list[Episode], log=None) -> TrainResult:
@@ -331,7 +332,8 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
                     + (f"  valid aux {vlosses['aux']:.3f}" if "aux" in vlosses else ""))
     policy.eval()
     seconds = time.perf_counter() - start
-    return TrainResult(policy, running, history[-1]["valid_loss"], seconds, history, candidates)
+    return TrainResult(policy, running, history[-1]["valid_loss"], seconds, history, candidates,
+                       torch.get_num_threads())
 
 
 @torch.no_grad()

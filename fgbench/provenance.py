@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as _dt
+import platform
 import subprocess
 import sys
 from functools import lru_cache
@@ -26,6 +27,24 @@ def git_commit() -> str:
     return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
+@lru_cache(maxsize=1)
+def cpu() -> str:
+    """The CPU model and the instruction set torch's kernels use on it: float results (a policy's
+    training above all) can differ between machines that differ in either."""
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    try:
+        import torch
+
+        return f"{model}; torch {torch.backends.cpu.get_cpu_capability()}"
+    except ImportError:  # pragma: no cover
+        return model
+
+
 def provenance() -> dict:
     v = versions()
     return {
@@ -37,4 +56,5 @@ def provenance() -> dict:
         "mujoco": v["mujoco"],
         "torch": v["torch"],
         "numpy": v["numpy"],
+        "cpu": cpu(),
     }

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from fgbench.hdf5io import atomic_path
@@ -33,11 +34,28 @@ def upsert_rows(path: Path, rows: list[dict], key: list[str]) -> pd.DataFrame:
         table = pd.concat([old, new], ignore_index=True)
     else:
         table = new
-    table = table.sort_values(key, kind="stable").reset_index(drop=True)
+    table = _blank_int_columns_as_int(table.sort_values(key, kind="stable").reset_index(drop=True))
     with atomic_path(path) as tmp:
         table.to_csv(tmp, index=False)
     write_parquet(table, path.with_suffix(".parquet"))
     return table
+
+
+def _blank_int_columns_as_int(table: pd.DataFrame) -> pd.DataFrame:
+    """Integer columns that some rows leave blank (a policy's selected step): pandas holds them as
+    floats or objects, which the CSV would print as "6000.0"; keep them nullable integers instead."""
+    for col in table.columns:
+        values = table[col]
+        if values.dtype != float and not (values.dtype == object and values.map(_number_or_blank).all()):
+            continue
+        given = pd.to_numeric(values.dropna())
+        if len(given) < len(values) and len(given) and bool(((given % 1) == 0).all()):
+            table[col] = pd.to_numeric(values).astype("Int64")
+    return table
+
+
+def _number_or_blank(v) -> bool:
+    return v is None or (isinstance(v, (int, float, np.number)) and not isinstance(v, bool))
 
 
 def write_parquet(table: pd.DataFrame, path: Path) -> None:

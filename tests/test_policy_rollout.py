@@ -9,6 +9,7 @@ from fgbench.errors import FgbenchError
 from fgbench.hdf5io import validate
 from fgbench.pipeline import policy_config
 from fgbench.policy import BCPolicy, load_policy, train_policy
+from fgbench.provenance import cpu
 from fgbench.rollout import CollectConfig, collect, load_rollouts
 
 KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
@@ -118,6 +119,23 @@ def test_the_auxiliary_loss_makes_the_keypoints_locate_the_object_and_stays_out_
         for ep in episodes:
             del ep.obs["object"]
         train_policy(config, episodes, [])
+
+
+def test_image_training_repeats_exactly_at_a_fixed_thread_count():
+    """Two trainings of one image recipe give the same weights on one machine at one torch thread
+    count (so a policy's row repeats there; 1 and 2 threads differ by ~1e-3 after 150 steps), and the
+    result says how many threads it used."""
+    config = policy_config("lift", "image", conv_channels=(8, 8, 8), steps=30, batch_size=16, hidden_dim=16,
+                           encoder_sizes=(32,), decoder_sizes=(32,))
+    train, valid = _blob_episodes(6, 0), _blob_episodes(2, 1)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        first, second = [train_policy(config, train, valid) for _ in range(2)]
+    finally:
+        torch.set_num_threads(before)
+    assert first.threads == second.threads == 2
+    assert all(torch.equal(first.policy.state_dict()[k], v) for k, v in second.policy.state_dict().items())
 
 
 def test_training_fits_the_demos_and_checkpoint_round_trips(lift_policy, lift_demos):
@@ -275,3 +293,4 @@ def test_checkpoint_selection_keeps_the_most_successful_candidate_and_guards_its
     table = pd.read_csv(results_dir() / "policies.csv")
     row = table[(table.task == "lift") & (table.modality == "low_dim") & (table.variant == "in_domain")].iloc[0]
     assert row.selected_step == 50 and row.selection_rollouts == "50:1/1 100:0/1"
+    assert row.train_threads == policy.extra["train_threads"] >= 1 and row.train_cpu == row.cpu == cpu()

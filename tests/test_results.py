@@ -39,3 +39,12 @@ def test_every_table_is_also_written_as_parquet(tmp_path):
     assert parquet.value.iloc[0] == 0.5 and pd.isna(parquet.value.iloc[1])
     assert list(parquet.reason.fillna("")) == ["", "no failures in this set"]
 
+
+
+def test_an_integer_column_that_some_rows_leave_blank_stays_integer(tmp_path):
+    path = tmp_path / "policies.csv"
+    upsert_rows(path, [{"task": "lift", "step": 6000, "rate": 0.5}], key=["task"])
+    upsert_rows(path, [{"task": "can", "step": None, "rate": 1.0}], key=["task"])
+    upsert_rows(path, [{"task": "square", "step": None, "rate": 0.25}], key=["task"])  # 6000 read back as a float
+    assert path.read_text().splitlines() == ["task,step,rate", "can,,1.0", "lift,6000,0.5", "square,,0.25"]
+    assert pd.read_parquet(path.with_suffix(".parquet")).step.tolist()[1] == 6000
