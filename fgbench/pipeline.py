@@ -8,6 +8,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+import time
 from pathlib import Path
 
 from fgbench import cache
@@ -111,10 +113,8 @@ def selection_seeds(config: PolicyConfig) -> range:
 def select_checkpoint(result, path: Path, workers: int | None = None, log=None) -> dict:
     """Roll out each candidate checkpoint of `result` in-domain on the selection seeds and load
     the most successful into result.policy (ties: the later step). Returns what the checkpoint
-    records about it (its valid_loss replaces the last step's). The candidates' files live beside `path` only while they are rolled out."""
-    import shutil
-    import time
-
+    records about it (its valid_loss replaces the last step's). The candidates' files live beside
+    `path` only while they are rolled out."""
     policy, config = result.policy, result.policy.config
     seeds = selection_seeds(config)
     scratch = path.parent / f".{path.stem}.candidates"
@@ -138,7 +138,8 @@ def select_checkpoint(result, path: Path, workers: int | None = None, log=None) 
     best = max(successes, key=lambda step: (successes[step], step))
     policy.load_state_dict(result.candidates[best]["state_dict"])
     policy.eval()
-    return {"selected_step": best, "valid_loss": result.candidates[best]["valid_loss"], "selection": json.dumps({str(k): v for k, v in successes.items()}),
+    return {"selected_step": best, "valid_loss": result.candidates[best]["valid_loss"],
+            "selection": json.dumps({str(k): v for k, v in successes.items()}),
             "selection_seeds": f"{seeds[0]}-{seeds[-1]}", "selection_seconds": time.perf_counter() - start}
 
 
