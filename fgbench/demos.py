@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from fgbench import cache
-from fgbench.envs import EnvConfig, TaskEnv
+from fgbench.envs import EnvConfig, TaskEnv, render_key
 from fgbench.errors import FgbenchError
 from fgbench.experts import get_expert
 from fgbench.hdf5io import Episode, atomic_path, read_dataset, write_dataset
@@ -200,8 +200,9 @@ def run_expert_episode(job: tuple) -> tuple[int, Episode | None, float]:
 
 
 def demo_path(config: DemoConfig) -> Path:
+    renders = render_key(EnvConfig(config.task, config.variant, config.modality))
     return cache.artifact_path("demos", f"{config.task}-{config.modality}", config.hashed(),
-                               _expert_version(config.task))
+                               _expert_version(config.task), *renders)
 
 
 def _expert_version(task: str) -> str:
@@ -282,7 +283,8 @@ def attempts_dir(config: DemoConfig) -> Path:
     decides = {k: getattr(c, k) for k in ("task", "variant", "modality", "action_noise", "post_success_steps")}
     if c.gripper_delay:  # absent at 0, so attempts checkpointed before the field existed keep their key
         decides["gripper_delay"] = c.gripper_delay
-    return cache.artifact_path("demos", f"{c.task}-{c.modality}-attempts", decides, _expert_version(c.task), suffix="")
+    return cache.artifact_path("demos", f"{c.task}-{c.modality}-attempts", decides, _expert_version(c.task),
+                               *render_key(EnvConfig(c.task, c.variant, c.modality)), suffix="")
 
 
 def _load_attempts(store: Path) -> list[tuple[int, Episode | None, float]]:

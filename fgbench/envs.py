@@ -128,10 +128,39 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
             ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
+    def _initialize_sim(self, xml_string=None):
+        # A hard reset replaces the sim here. robosuite frees the old one only with its on-screen
+        # renderer; otherwise the old sim and its render context are left to the garbage collector,
+        # which may free them while the new context is current, and freeing a render context
+        # deletes the GL framebuffers of whichever context is current: every later frame of that
+        # episode was uninitialised memory (measured: the first demo of each worker process, 2 of
+        # 50 lift image demos). Free it now, in its own context.
+        old = getattr(self, "sim", None)
+        if old is not None and getattr(old, "_render_context_offscreen", None) is not None:
+            bind_render_context(old)
+            self._destroy_sim()
+        base._initialize_sim(self, xml_string)
+
     cls_name = f"Fgbench_{env_name}_{variant.name}_{len(_VARIANT_CLASSES)}"
-    cls = type(cls_name, (base,), {"_load_model": _load_model, "_reset_internal": _reset_internal})
+    cls = type(cls_name, (base,), {"_load_model": _load_model, "_initialize_sim": _initialize_sim,
+                                   "_reset_internal": _reset_internal})
     _VARIANT_CLASSES[key] = cls
     return cls
+
+
+# Bumped when rendered frames change, so cached artifacts that hold frames are made anew.
+# 2: render contexts freed and bound explicitly (variant_env_class, bind_render_context); frames
+# made before could be uninitialised memory.
+RENDER_REVISION = 2
+
+
+def bind_render_context(sim) -> None:
+    """Make `sim`'s offscreen render context the thread's current GL context (no-op without one).
+    robosuite renders into whichever context is current and binds its own only when creating it,
+    so two rendering envs in one process (or one freed beside another) would mix them up."""
+    ctx = getattr(sim, "_render_context_offscreen", None)
+    if ctx is not None:
+        ctx.gl_ctx.make_current()
 
 
 @dataclass(frozen=True)
@@ -202,11 +231,13 @@ class TaskEnv:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (self.action_dim,):
             raise FgbenchError(f"action has shape {action.shape}; {self.config.task} takes ({self.action_dim},)")
+        bind_render_context(self.env.sim)
         raw, reward, _, _ = self.env.step(action)
         return self._observe(raw), float(reward), self.is_success()
 
     def refresh(self) -> dict[str, np.ndarray]:
         """Observations of the current sim state (after the state was changed from outside)."""
+        bind_render_context(self.env.sim)
         self.env.sim.forward()
         return self._observe(self.env._get_observations(force_update=True))
 
@@ -243,6 +274,8 @@ class TaskEnv:
         return json.dumps(self.env_args(), sort_keys=True)
 
     def close(self) -> None:
+        if self.env.sim is not None:
+            bind_render_context(self.env.sim)  # its GL objects are freed in its own context
         self.env.close()
 
     def __enter__(self) -> "TaskEnv":
@@ -250,6 +283,12 @@ class TaskEnv:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def render_key(config: EnvConfig) -> tuple:
+    """What a cached artifact made in envs of `config` adds to its key for its frames: the render
+    revision if they render, nothing otherwise (so low-dim demos keep their keys)."""
+    return ({"render_revision": RENDER_REVISION},) if _cameras(config)[0] else ()
 
 
 def _cameras(config: EnvConfig) -> tuple[tuple[str, ...], int]:

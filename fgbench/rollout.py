@@ -19,7 +19,7 @@ import numpy as np
 
 from fgbench import cache
 from fgbench.data import Rollout
-from fgbench.envs import EnvConfig, TaskEnv, env_args
+from fgbench.envs import EnvConfig, TaskEnv, env_args, render_key
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
 from fgbench.policy import BCPolicy, load_policy
@@ -141,7 +141,8 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
 
 def rollout_path(policy_path: Path, config: CollectConfig) -> Path:
     name = f"{config.task}-{config.modality}-{config.condition}"
-    return cache.artifact_path("rollouts", name, config, cache.file_hash(policy_path))
+    env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
+    return cache.artifact_path("rollouts", name, config, cache.file_hash(policy_path), *render_key(env_config))
 
 
 def collect(policy_path: str | Path, config: CollectConfig, workers: int | None = None, out: Path | None = None,

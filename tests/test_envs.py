@@ -1,6 +1,7 @@
 """Every variant builds, steps and really differs from in-domain in what it claims."""
 
 import fnmatch
+import gc
 
 import mujoco
 import numpy as np
@@ -46,6 +47,37 @@ def test_fast_render_really_turns_shadows_and_reflections_off():
         env.reset(1)  # a hard reset builds a new render context: the flags must follow it
         scn = env.env.sim._render_context_offscreen.scn
         assert scn.flags[flags.mjRND_SHADOW] == 0 and scn.flags[flags.mjRND_REFLECTION] == 0
+
+
+def _frames(env, seed: int, steps: int = 4, collect_garbage: bool = False, beside=None) -> np.ndarray:
+    """agentview frames of a zero-action episode; `beside`: another env reset and stepped in between."""
+    obs = env.reset(seed)
+    if collect_garbage:
+        gc.collect()
+    if beside is not None:
+        beside.reset(seed + 1)  # its new render context becomes the current one
+    frames = [obs["agentview_image"]]
+    for _ in range(steps):
+        obs, _, _ = env.step(np.zeros(env.action_dim))
+        frames.append(obs["agentview_image"])
+        if beside is not None:
+            beside.step(np.zeros(beside.action_dim))
+    return np.stack(frames)
+
+
+def test_frames_survive_the_garbage_collector_and_a_second_rendering_env():
+    """A hard reset leaves the previous sim's render context to be freed; freed by the garbage
+    collector while the new context was current, it deleted the new one's framebuffers and every
+    later frame of the episode was uninitialised memory (2 of 50 lift image demos were). A second
+    env's context, current after its reset, must not take the first env's frames either."""
+    with make_env("lift", "in_domain", "image") as env:
+        reference = _frames(env, 3)
+        assert np.abs(np.diff(reference.astype(int), axis=2)).mean() < 10  # a scene, not noise
+        for _ in range(3):
+            np.testing.assert_array_equal(_frames(env, 3, collect_garbage=True), reference)
+        with make_env("lift", "ood_material", "image") as other:
+            np.testing.assert_array_equal(_frames(env, 3, beside=other), reference)
+        np.testing.assert_array_equal(_frames(env, 3, collect_garbage=True), reference)  # after it was closed
 
 
 def test_images_are_right_way_up():
@@ -273,3 +305,20 @@ def test_rendering_then_training_in_one_process_does_not_crash():
             "m(torch.randn(2, 3)).sum().backward(); opt.step(); print('trained')\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and "trained" in done.stdout, done.stderr[-2000:]
+
+
+def test_artifacts_that_hold_frames_are_keyed_by_the_render_revision(tmp_path, monkeypatch):
+    """Frames made before a rendering fix are not reused after it; low-dim demos keep their keys."""
+    from fgbench import envs
+    from fgbench.demos import DemoConfig, attempts_dir, demo_path
+    from fgbench.rollout import CollectConfig, rollout_path
+
+    policy = tmp_path / "policy.pt"
+    policy.write_bytes(b"weights")
+    keys = lambda: (demo_path(DemoConfig("lift", "image")), attempts_dir(DemoConfig("lift", "image")),  # noqa: E731
+                    rollout_path(policy, CollectConfig("lift", "low_dim", record_frames=True)),
+                    demo_path(DemoConfig("lift")), rollout_path(policy, CollectConfig("lift", record_frames=False)))
+    before = keys()
+    monkeypatch.setattr(envs, "RENDER_REVISION", envs.RENDER_REVISION + 1)
+    after = keys()
+    assert [a != b for a, b in zip(before, after)] == [True, True, True, False, False]
