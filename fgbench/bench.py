@@ -247,7 +247,7 @@ def run_bench(quick: bool = False, select: str | None = None, out: Path | None =
 def write_csv(rows: list[dict], path: Path) -> Path:
     import pandas as pd
 
-    from fgbench.hdf5io import atomic_path
+    from fgbench.cache import atomic_path
 
     df = pd.DataFrame(rows)
     cols = [c for c in COLUMNS if c in df.columns] + [c for c in df.columns if c not in COLUMNS]

@@ -459,7 +459,8 @@ def cache_ls(
     stage: Optional[str] = typer.Option(None, help="Only this stage (demos, policies, rollouts, detections, ...)."),
     files: bool = typer.Option(False, "--files", help="One line per artifact instead of per stage."),
 ) -> None:
-    """What the cache holds, per stage (entries, size, unfinished writes)."""
+    """What the cache holds, per stage (entries, size, unfinished writes, damaged entries moved
+    aside, entries being made now)."""
     from fgbench import cache
 
     found = cache.entries(stage)
@@ -468,14 +469,39 @@ def cache_ls(
         for col in ("stage", "artifact", "size"):
             table.add_column(col)
         for e in found:
-            table.add_row(e["stage"], e["name"] + (" (unfinished)" if e["partial"] else ""), _size(e["bytes"]))
+            state = " (unfinished)" if e["partial"] else " (damaged, moved aside)" if e["damaged"] else \
+                " (being made)" if e["locked"] else ""
+            table.add_row(e["stage"], e["name"] + state, _size(e["bytes"]))
     else:
-        for col in ("stage", "entries", "size", "unfinished"):
+        for col in ("stage", "entries", "size", "unfinished", "damaged", "being made"):
             table.add_column(col)
         for st in dict.fromkeys(e["stage"] for e in found):
             mine = [e for e in found if e["stage"] == st]
-            table.add_row(st, str(len(mine)), _size(sum(e["bytes"] for e in mine)), str(sum(e["partial"] for e in mine)))
+            table.add_row(st, str(len(mine)), _size(sum(e["bytes"] for e in mine)),
+                          *(str(sum(e[k] for e in mine)) for k in ("partial", "damaged", "locked")))
     console.print(table)
+
+
+@cache_app.command("verify")
+def cache_verify(
+    stage: Optional[str] = typer.Option(None, help="Only this stage."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Report damaged entries, move nothing."),
+) -> None:
+    """Check every entry against its recorded size and sha256 (or, for entries made before records
+    existed, that it opens); damaged ones are moved aside for the next run to make again. Exits 1
+    when any was damaged."""
+    from fgbench import cache
+
+    checked = [e for e in cache.entries(stage) if not (e["partial"] or e["damaged"] or e["locked"])
+               and e["path"].is_file()]
+    damaged = cache.verify(stage, dry_run=dry_run)
+    for e in damaged:
+        console.print(f"damaged: {e['stage']}/{e['name']}: {e['problem']}", highlight=False)
+    verb = "found" if dry_run else "moved aside"
+    console.print(f"verified {len(checked)} entries: {len(checked) - len(damaged)} whole, {len(damaged)} damaged "
+                  f"({verb})", highlight=False)
+    if damaged:
+        raise typer.Exit(1)
 
 
 @cache_app.command("gc")
@@ -484,7 +510,8 @@ def cache_gc(
     stage: Optional[str] = typer.Option(None, help="Only this stage."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Show what would go, delete nothing."),
 ) -> None:
-    """Delete unfinished writes (and, with --older-than, old artifacts); the next run recomputes what it needs."""
+    """Delete unfinished writes and damaged entries moved aside (and, with --older-than, old
+    artifacts); the next run recomputes what it needs."""
     from fgbench import cache
 
     removed = cache.gc(older_than_days=older_than, stage=stage, dry_run=dry_run)

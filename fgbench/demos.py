@@ -38,7 +38,7 @@ from fgbench import cache
 from fgbench.envs import EnvConfig, TaskEnv, render_key
 from fgbench.errors import FgbenchError
 from fgbench.experts import get_expert
-from fgbench.hdf5io import Episode, atomic_path, read_dataset, write_dataset
+from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
 from fgbench.taskspec import get_task
 
@@ -223,8 +223,12 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
     get_expert(config.task)  # clear error if the task has no expert
     config = config.resolved()
     path = Path(out) if out else demo_path(config)
-    if path.exists() and not force:
-        return path, dict(read_stats(path))
+    cache.ensure(path, lambda tmp: _make_demos(config, tmp, workers, force), force=force)
+    return path, {**read_stats(path), **cache.measured(path, "expert", {})}
+
+
+def _make_demos(config: DemoConfig, path: Path, workers: int | None, force: bool) -> dict:
+    """Write `config`'s demos file at `path` (under the demos' cache lock); returns what it measured."""
     env_config = EnvConfig(config.task, config.variant, config.modality)
     store = attempts_dir(config)
     if force:
@@ -245,7 +249,7 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
                 for s in range(first, first + chunk)]
         results = run_parallel(run_expert_episode, jobs, workers=workers,
                                description=f"demos {config.task}/{config.modality} ({n_successes()}/{config.n} kept)")
-        with atomic_path(store / f"seeds-{first:09d}-{first + chunk - 1:09d}.pkl") as tmp:
+        with cache.atomic_path(store / f"seeds-{first:09d}-{first + chunk - 1:09d}.pkl") as tmp:
             tmp.write_bytes(pickle.dumps(results))
         done += results
     # the first n successes; the attempts (and seconds) it took to reach the n-th of them
@@ -269,10 +273,11 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
     masks = {"valid": sorted(order[:n_valid].tolist()), "train": sorted(order[n_valid:].tolist())}
     with TaskEnv(env_config) as env:
         env_args = env.env_args()
-    stats = {"expert_attempts": attempts, "expert_successes": len(kept), "expert_seconds": round(seconds, 2)}
+    stats = {"expert_attempts": attempts, "expert_successes": len(kept)}
     write_dataset(path, kept, env_args, masks=masks, attrs={**stats, "config": config.hashed()})
     shutil.rmtree(store, ignore_errors=True)  # the demos file holds what is needed now
-    return path, stats
+    # wall-clock time goes in the entry's record, not the file: the same demos are then the same bytes
+    return {"expert": {"expert_seconds": round(seconds, 2)}}
 
 
 def attempts_dir(config: DemoConfig) -> Path:
@@ -306,7 +311,7 @@ def read_stats(path: Path) -> dict:
     import h5py
 
     with h5py.File(path, "r") as f:
-        return {k: f["data"].attrs[k] for k in ("expert_attempts", "expert_successes") if k in f["data"].attrs}
+        return {k: int(f["data"].attrs[k]) for k in ("expert_attempts", "expert_successes") if k in f["data"].attrs}
 
 
 def load_demos(path: Path, obs_keys: list[str], split: str | None = None) -> list[Episode]:

@@ -14,27 +14,29 @@ Layout (robomimic's, which fgbench both writes and reads)::
 
 Rollout files add per-episode `features` (N, K+A) = [h, a], `success` (N,) success-so-far and
 `frames` (N, 84, 84, 3) of the detector camera, plus attrs (final success, variant, seed, ...).
-Files are written to a temporary name and renamed, so a crash never leaves a file that looks whole.
+Files are written to a temporary name and renamed, so a crash never leaves a file that looks whole,
+and byte for byte the same for the same content: no timestamps in object headers, attributes in
+sorted order.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable
 
 import h5py
 import numpy as np
 
+from fgbench.cache import atomic_path
 from fgbench.errors import FgbenchError
 
 REQUIRED_DATASETS = ("actions", "rewards", "dones", "states")
 # Frames and images compress well and dominate file size; low-dim arrays are small.
 _IMAGE_OPTS = dict(compression="gzip", compression_opts=4, shuffle=True)
+_NO_TIMES = dict(track_times=False)  # h5py's default today, said here so that it stays so
 
 
 class DatasetError(FgbenchError):
@@ -56,30 +58,11 @@ class Episode:
         return int(len(self.actions))
 
 
-@contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        # mkstemp makes the file 0600; a finished artifact gets the permissions of any new file
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _write_obs(group: h5py.Group, obs: dict[str, np.ndarray]) -> None:
     for key, value in obs.items():
         value = np.asarray(value)
         opts = _IMAGE_OPTS if value.dtype == np.uint8 and value.ndim == 4 else {}
-        group.create_dataset(key, data=value, **opts)
+        group.create_dataset(key, data=value, **opts, **_NO_TIMES)
 
 
 def _attr(value):
@@ -101,12 +84,12 @@ def write_dataset(path: str | os.PathLike, episodes: Iterable[Episode], env_args
             n = len(ep)
             g = data.create_group(f"demo_{i}")
             g.attrs["num_samples"] = n
-            for k, v in ep.attrs.items():
+            for k, v in sorted(ep.attrs.items()):
                 g.attrs[k] = _attr(v)
-            g.create_dataset("actions", data=np.asarray(ep.actions))
-            g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
-            g.create_dataset("dones", data=np.asarray(ep.dones, dtype=np.int64))
-            g.create_dataset("states", data=np.asarray(ep.states))
+            g.create_dataset("actions", data=np.asarray(ep.actions), **_NO_TIMES)
+            g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64), **_NO_TIMES)
+            g.create_dataset("dones", data=np.asarray(ep.dones, dtype=np.int64), **_NO_TIMES)
+            g.create_dataset("states", data=np.asarray(ep.states), **_NO_TIMES)
             _write_obs(g.create_group("obs"), ep.obs)
             if ep.next_obs is not None:
                 _write_obs(g.create_group("next_obs"), ep.next_obs)
@@ -115,16 +98,16 @@ def write_dataset(path: str | os.PathLike, episodes: Iterable[Episode], env_args
                     g["frames"] = h5py.SoftLink(f"/data/demo_{i}/obs/{link_frames_to}")
                     continue
                 v = np.asarray(v)
-                g.create_dataset(k, data=v, **(_IMAGE_OPTS if v.dtype == np.uint8 and v.ndim == 4 else {}))
+                g.create_dataset(k, data=v, **(_IMAGE_OPTS if v.dtype == np.uint8 and v.ndim == 4 else {}), **_NO_TIMES)
             total += n
         data.attrs["total"] = total
         data.attrs["env_args"] = json.dumps(env_args, sort_keys=True)
-        for k, v in (attrs or {}).items():
+        for k, v in sorted((attrs or {}).items()):
             data.attrs[k] = _attr(v)
         if masks:
             mask = f.create_group("mask")
             for name, idx in masks.items():
-                mask.create_dataset(name, data=np.array([f"demo_{i}".encode() for i in idx], dtype="S"))
+                mask.create_dataset(name, data=np.array([f"demo_{i}".encode() for i in idx], dtype="S"), **_NO_TIMES)
     return path
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pandas as pd
 
 from fgbench.errors import FgbenchError
-from fgbench.hdf5io import atomic_path
+from fgbench.cache import atomic_path
 
 SECTIONS = ("detection", "ablation", "restart", "timing")
 

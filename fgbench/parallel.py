@@ -51,8 +51,24 @@ NOT_FORWARDED = ("FGBENCH_BACKEND", "FGBENCH_RAY_ADDRESS")  # a task itself runs
 _backend: dict = {}  # set_backend's choice: {"name": ..., "address": ...}; empty = read the environment
 
 
+def available_cores() -> int:
+    """The cores this process may run on: its CPU affinity, capped by a cgroup CPU quota (a
+    container's `--cpus`), not the machine's count that os.cpu_count() reports."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    try:  # cgroup v2: "max 100000" or "<quota> <period>"
+        quota, period = open("/sys/fs/cgroup/cpu.max").read().split()
+        if quota != "max":
+            cores = min(cores, max(1, int(-(-int(quota) // int(period)))))
+    except (OSError, ValueError):
+        pass
+    return max(1, cores)
+
+
 def default_workers() -> int:
-    return int(os.environ.get("FGBENCH_WORKERS", min(2, os.cpu_count() or 1)))
+    return int(os.environ.get("FGBENCH_WORKERS", min(2, available_cores())))
 
 
 def single_thread() -> None:

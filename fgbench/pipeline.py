@@ -19,7 +19,7 @@ from fgbench.hdf5io import validate
 from fgbench.policy import PolicyConfig, train_policy
 from fgbench.provenance import cpu, provenance
 from fgbench.results import results_dir, upsert_rows
-from fgbench.rollout import CollectConfig, collect, load_rollouts
+from fgbench.rollout import CollectConfig, collect, episode_seconds, load_rollouts
 from fgbench.runlog import stage
 from fgbench.taskspec import get_task
 
@@ -80,27 +80,39 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
     demos = ensure_demos(task, modality, n_demos, workers=workers)
     path = cache.artifact_path("policies", f"{task}-{modality}", config.hashed(), cache.file_hash(demos),
                                suffix=".pt")
-    if path.exists() and not force:
-        return path
-    # auxiliary targets come from the file where it has them (robomimic's image files do), else
-    # from its states
-    in_file = set(validate(demos)["obs_keys"])
-    keys = [*config.obs_keys, *config.image_keys, *(k for k in config.aux_keys if k in in_file)]
-    train, valid = load_demos(demos, keys, "train"), load_demos(demos, keys, "valid")
-    add_privileged_obs(task, [*train, *valid], config.aux_keys)
-    with stage(f"train policy {task}/{modality} ({config.steps} steps, {len(train)} demos)"):
-        result = train_policy(config, train, valid, log=log)
-    extra = {
-        "demos": str(demos), "demos_hash": cache.file_hash(demos), "n_demos": n_demos,
-        "train_loss": result.train_loss, "valid_loss": result.valid_loss, "train_seconds": result.seconds,
-        # a training's floats repeat on the same CPU at the same torch thread count, not across either
-        "train_threads": result.threads, "train_cpu": cpu(),
-        "history": json.dumps(result.history),
-    }
-    if len(result.candidates) > 1:
-        extra.update(select_checkpoint(result, path, workers=workers, log=log))
-    result.policy.save(path, extra=extra)
-    return path
+
+    def make(tmp: Path) -> dict:
+        # auxiliary targets come from the file where it has them (robomimic's image files do), else
+        # from its states
+        in_file = set(validate(demos)["obs_keys"])
+        keys = [*config.obs_keys, *config.image_keys, *(k for k in config.aux_keys if k in in_file)]
+        train, valid = load_demos(demos, keys, "train"), load_demos(demos, keys, "valid")
+        add_privileged_obs(task, [*train, *valid], config.aux_keys)
+        with stage(f"train policy {task}/{modality} ({config.steps} steps, {len(train)} demos)"):
+            result = train_policy(config, train, valid, log=log)
+        extra = {
+            "demos": str(demos), "demos_hash": cache.file_hash(demos), "n_demos": n_demos,
+            "train_loss": result.train_loss, "valid_loss": result.valid_loss,
+            # a training's floats repeat on the same CPU at the same torch thread count, not across either
+            "train_threads": result.threads, "train_cpu": cpu(),
+            "history": json.dumps(result.history),
+        }
+        # wall-clock times go in the entry's record, not the checkpoint: the same training then
+        # gives the same bytes, and every rollout keyed by the checkpoint's hash stays valid
+        measured = {"train_seconds": result.seconds}
+        if len(result.candidates) > 1:
+            selection = select_checkpoint(result, path, workers=workers, log=log)
+            measured["selection_seconds"] = selection.pop("selection_seconds")
+            extra.update(selection)
+        result.policy.save(tmp, extra=extra)
+        return measured
+
+    return cache.ensure(path, make, force=force)
+
+
+def train_seconds(policy_path: Path, policy) -> float:
+    """How long the checkpoint's training took (its cache record; older checkpoints kept it inside)."""
+    return float(cache.measured(policy_path, "train_seconds", policy.extra.get("train_seconds", 0.0)))
 
 
 SELECTION_SEED = 500_000  # checkpoint selection's rollouts: disjoint from demos, evaluation and protocols
@@ -174,13 +186,13 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
         path = collect(policy_path, config, workers=workers)
         rollouts = load_rollouts(path, with_frames=False)
         successes = sum(r.success for r in rollouts)
-        seconds = sum(r.meta["seconds"] for r in rollouts)
+        seconds = sum(episode_seconds(path))
         steps = sum(len(r) for r in rollouts)
         row = {
             "task": task, "modality": modality, "variant": variant, "rollouts": n, "successes": successes,
             "success_rate": round(successes / n, 4), "eval_seeds": f"{seed}-{seed + n - 1}",
             "policy_hash": cache.file_hash(policy_path), "n_demos": policy.extra.get("n_demos"),
-            "train_steps": policy.config.steps, "train_seconds": round(policy.extra.get("train_seconds", 0.0), 1),
+            "train_steps": policy.config.steps, "train_seconds": round(train_seconds(policy_path, policy), 1),
             "valid_loss": round(policy.extra.get("valid_loss", float("nan")), 5),
             "selected_step": selected_step, "selection_rollouts": selection,
             "train_threads": policy.extra.get("train_threads"), "train_cpu": policy.extra.get("train_cpu", ""),

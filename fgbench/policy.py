@@ -20,6 +20,7 @@ A checkpoint holds config, normalisation statistics and weights in one file.
 from __future__ import annotations
 
 import copy
+import io
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,8 +30,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fgbench.cache import atomic_path
 from fgbench.errors import FgbenchError
-from fgbench.hdf5io import Episode, atomic_path
+from fgbench.hdf5io import Episode
 
 
 @dataclass(frozen=True)
@@ -206,8 +208,12 @@ class BCPolicy(nn.Module):
             "state_dict": self.state_dict(),
             "extra": extra or {},
         }
+        # through memory: torch.save names the archive's root folder after the file, and the
+        # temporary file's random name would make the same checkpoint different bytes each time
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
         with atomic_path(path) as tmp:
-            torch.save(payload, tmp)
+            tmp.write_bytes(buffer.getvalue())
         return Path(path)
 
 

@@ -29,7 +29,7 @@ import pandas as pd
 
 from fgbench import cache
 from fgbench.errors import FgbenchError
-from fgbench.hdf5io import atomic_path
+from fgbench.cache import atomic_path
 
 MAX_TSNE_STEPS = 200  # per rollout in Figure 5; longer rollouts are subsampled evenly
 MAX_SHELL_STEPS = 120  # positive steps in Figure 7 (each with c negatives)

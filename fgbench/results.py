@@ -1,5 +1,5 @@
 """Result tables under results/: tidy CSV rows (and the same table as Parquet beside it), upserted by
-key, written atomically."""
+key, written atomically, one writer at a time (runs that share a results folder lose no rows)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from fgbench.hdf5io import atomic_path
+from fgbench.cache import atomic_path, lock
 
 
 def results_dir() -> Path:
@@ -24,7 +24,11 @@ def upsert_rows(path: Path, rows: list[dict], key: list[str]) -> pd.DataFrame:
     ("pool", "metric") a new row supersedes every old row of its evaluation (same values in the key
     columns before those two): pools or metrics an earlier run wrote do not linger beside the new
     ones. Other tables (keyed by e.g. task) supersede rows with the same full key."""
-    new = pd.DataFrame(rows)
+    with lock(path):  # read, merge and write as one step, or a concurrent run's rows are lost
+        return _upsert(path, pd.DataFrame(rows), key)
+
+
+def _upsert(path: Path, new: pd.DataFrame, key: list[str]) -> pd.DataFrame:
     match = key[:-2] if key[-2:] == ["pool", "metric"] else key
     if path.exists():
         old = pd.read_csv(path)

@@ -161,20 +161,33 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
         raise FgbenchError(f"{policy_path} is a {policy.config.task}/{policy.config.modality} policy, "
                            f"not {config.task}/{config.modality}")
     path = Path(out) if out else rollout_path(policy_path, config)
-    if path.exists() and not force:
-        return path
-    phash = cache.file_hash(policy_path)
-    jobs = [(str(policy_path), phash, config, config.seed + i) for i in range(config.n)]
-    episodes = run_parallel(run_policy_episode, jobs, workers=workers,
-                            description=f"rollouts {config.task}/{config.modality}/{config.condition}",
-                            rate=lambda ep: f"{len(ep) / ep.attrs['seconds']:.0f} steps/s")
-    env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
-    n_success = sum(bool(ep.attrs["success"]) for ep in episodes)
-    write_dataset(path, episodes, env_args(env_config),
-                  attrs={"config": asdict(config), "policy_hash": phash, "successes": n_success,
-                         "policy_path": str(policy_path)},
-                  link_frames_to=f"{spec.frame_camera}_image")
-    return path
+
+    def make(tmp: Path) -> dict:
+        phash = cache.file_hash(policy_path)
+        jobs = [(str(policy_path), phash, config, config.seed + i) for i in range(config.n)]
+        episodes = run_parallel(run_policy_episode, jobs, workers=workers,
+                                description=f"rollouts {config.task}/{config.modality}/{config.condition}",
+                                rate=lambda ep: f"{len(ep) / ep.attrs['seconds']:.0f} steps/s")
+        # wall-clock seconds go in the entry's record, not the file: the same rollouts are the same bytes
+        seconds = [round(float(ep.attrs.pop("seconds")), 4) for ep in episodes]
+        env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
+        n_success = sum(bool(ep.attrs["success"]) for ep in episodes)
+        write_dataset(tmp, episodes, env_args(env_config),
+                      attrs={"config": asdict(config), "policy_hash": phash, "successes": n_success,
+                             "policy_path": str(policy_path)},
+                      link_frames_to=f"{spec.frame_camera}_image")
+        return {"episode_seconds": seconds}
+
+    return cache.ensure(path, make, force=force)
+
+
+def episode_seconds(path: str | Path) -> list[float]:
+    """Wall-clock seconds of each rollout in a rollout file (from its cache record; files written
+    before records existed kept them in each episode's attributes)."""
+    recorded = cache.measured(path, "episode_seconds")
+    if recorded is not None:
+        return list(recorded)
+    return [float(ep.attrs.get("seconds", float("nan"))) for ep in read_dataset(path)]
 
 
 def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:

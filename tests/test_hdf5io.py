@@ -133,7 +133,7 @@ def test_failed_write_leaves_no_file(tmp_path):
 def test_atomic_write_leaves_no_partial_file_and_normal_permissions(tmp_path):
     import os
 
-    from fgbench.hdf5io import atomic_path
+    from fgbench.cache import atomic_path
 
     target = tmp_path / "out.txt"
     with pytest.raises(RuntimeError):

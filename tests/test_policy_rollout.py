@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from fgbench import cache
 from fgbench.demos import DemoConfig, generate_demos, load_demos
 from fgbench.errors import FgbenchError
 from fgbench.hdf5io import validate
@@ -138,9 +139,10 @@ def test_image_training_repeats_exactly_at_a_fixed_thread_count():
     assert all(torch.equal(first.policy.state_dict()[k], v) for k, v in second.policy.state_dict().items())
 
 
-def test_training_fits_the_demos_and_checkpoint_round_trips(lift_policy, lift_demos):
+def test_training_fits_the_demos_and_checkpoint_round_trips(lift_policy, lift_demos, tmp_path):
     result, path = lift_policy
     assert result.history[-1]["train_loss"] < result.history[0]["train_loss"]
+    assert result.policy.save(tmp_path / "again.pt").read_bytes() == path.read_bytes()  # same weights, same bytes
     loaded = load_policy(path)
     ep = load_demos(lift_demos[0], KEYS)[0]
     obs = {k: ep.obs[k][3] for k in KEYS}
@@ -187,6 +189,9 @@ def test_rollout_features_are_the_policy_hidden_state_and_action(short_rollouts)
 def test_collection_is_deterministic_across_runs_and_worker_counts(short_rollouts, tmp_path):
     policy_path, config, first = short_rollouts
     again = collect(policy_path, config, workers=2, out=tmp_path / "b.hdf5")
+    # byte for byte: no timestamps or wall-clock seconds in the file (those go in its cache record)
+    assert again.read_bytes() == first.read_bytes()
+    assert len(cache.measured(again, "episode_seconds")) == config.n
     for a, b in zip(load_rollouts(first), load_rollouts(again)):
         np.testing.assert_array_equal(a.features, b.features)
         np.testing.assert_array_equal(a.frames, b.frames)

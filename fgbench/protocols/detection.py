@@ -28,7 +28,6 @@ from fgbench import cache, metrics as M
 from fgbench.data import Rollout
 from fgbench.detector import Detector, get_detector
 from fgbench.errors import FgbenchError
-from fgbench.hdf5io import atomic_path
 from fgbench.parallel import one_torch_thread, run_parallel
 from fgbench.pipeline import ensure_policy
 from fgbench.profile import Profile
@@ -168,16 +167,16 @@ def calibrated_detector(detector: str, seed: int, sets: RolloutSets, profile: Pr
     if reason is not None:
         raise FgbenchError(f"detector {detector!r} cannot run here: {reason}")
     path = detector_path(task, modality, detector, seed, sets.files, config, profile.alpha)
-    if path.exists() and not force:
-        payload = load_detector_payload(path)
-    else:
+
+    def make(tmp: Path) -> None:
         fitted = fit_and_calibrate(detector, seed, sets, profile)
         payload = {"detector": fitted.detector, "threshold": fitted.threshold.value, "reason": fitted.threshold.reason,
                    "calib_scores": np.asarray(fitted.calib_scores), "fit_seconds": fitted.fit_seconds,
                    "training_rollouts": fitted.training_rollouts}
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as f:
-                pickle.dump(payload, f)
+        with open(tmp, "wb") as f:
+            pickle.dump(payload, f)
+
+    payload = load_detector_payload(cache.ensure(path, make, force=force))
     return Calibrated(payload["detector"], M.Value(payload["threshold"], payload["reason"]), payload["calib_scores"],
                       payload["fit_seconds"], payload["training_rollouts"], path)
 
@@ -264,13 +263,14 @@ def scores_path(task: str, modality: str, detector: str, seed: int, files: dict[
 
 def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau) -> None:
     """Per-step test scores, for plots (score curves, restart figures)."""
-    path = scores_path(task, modality, detector, seed, sets.files)
-    with atomic_path(path) as tmp:
+    def make(tmp: Path) -> None:
         with open(tmp, "wb") as f:
             np.savez_compressed(
                 f, threshold=tau, success=np.array([r.success for r in sets.test]),
                 condition=np.array([r.meta["condition"] for r in sets.test]),
                 **{f"scores_{i}": s for i, s in enumerate(scores)})
+
+    cache.ensure(scores_path(task, modality, detector, seed, sets.files), make, force=True)
 
 
 def _detector_sources(detector: str) -> list[str]:
@@ -308,14 +308,12 @@ def evaluation_path(detector: str, seed: int, sets: RolloutSets, profile: Profil
 def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
                     force: bool = False, log=print) -> list[dict]:
     """`evaluate`, cached at `evaluation_path`."""
-    key = evaluation_path(detector, seed, sets, profile, task, modality)
-    if key.exists() and not force:
-        return json.loads(key.read_text())
-    log(f"{task}/{modality}: {detector} seed {seed}")
-    rows = evaluate(detector, seed, sets, profile, task, modality, force=force)
-    with atomic_path(key) as tmp:
-        tmp.write_text(json.dumps(rows))
-    return rows
+    def make(tmp: Path) -> None:
+        log(f"{task}/{modality}: {detector} seed {seed}")
+        tmp.write_text(json.dumps(evaluate(detector, seed, sets, profile, task, modality, force=force)))
+
+    return json.loads(cache.ensure(evaluation_path(detector, seed, sets, profile, task, modality), make,
+                                   force=force).read_text())
 
 
 _WORKER_SETS: dict = {}  # a worker's rollout sets: {"files": RolloutSets.files, "sets": RolloutSets}
@@ -343,7 +341,7 @@ def evaluate_grid(task: str, modality: str, sets: RolloutSets, jobs: list[tuple[
     one thread does nearly as fast as two, so two fits at once take about half the time of two in
     turn. Returns each job's rows, in order."""
     todo = [(task, modality, d, s, p, sets.files, force) for d, s, p in jobs
-            if force or not evaluation_path(d, s, sets, p, task, modality).exists()]
+            if force or cache.check(evaluation_path(d, s, sets, p, task, modality)) is not None]
     if todo:
         log(f"{task}/{modality}: fitting {len(todo)} detector x seed pairs")
         _WORKER_SETS.update(files=sets.files, sets=sets)  # jobs run in this process (workers=1) use these

@@ -40,7 +40,7 @@ from fgbench import cache, metrics as M
 from fgbench.protocols.detection import calibrated_detector, load_detector_payload  # noqa: F401 (workers, tests)
 from fgbench.data import Frame
 from fgbench.errors import FgbenchError
-from fgbench.hdf5io import atomic_path
+from fgbench.cache import atomic_path
 from fgbench.profile import Profile
 from fgbench.taskspec import DisturbanceSpec, get_task
 
@@ -444,21 +444,22 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
             keys = {s: cache.artifact_path(
                 "restarts", f"{task}-{modality}-{detector}-s{seed}-{s}", cache.file_hash(det_path), protocol_code,
                 episode_seeds, p, max_restarts, horizon, spec.disturbances, suffix=".json") for s in settings}
-            todo = [s for s in settings if force or not keys[s].exists()]
-            if todo:
-                log(f"{task}/{modality}: restart {detector} seed {seed} ({', '.join(todo)}), {n_episodes} episodes")
-                jobs = [RestartJob(sets.policy_path, str(det_path), task, modality, es, tuple(todo), tau.value,
-                                   horizon, p, max_restarts, with_image) for es in episode_seeds]
-                start = time.perf_counter()
-                results = run_parallel(restart_job, jobs, workers=workers,
-                                       description=f"restart {task}/{modality}/{detector}")
-                wall = time.perf_counter() - start
-                for i, s in enumerate(todo):
-                    record = {"task": task, "modality": modality, "detector": detector, "seed": seed, "setting": s,
-                              "tau": tau.value, "tau_reason": tau.reason, "wall_seconds": wall,
-                              "settings_run_together": list(todo), "episodes": [r[i] for r in results]}
-                    with atomic_path(keys[s]) as tmp:
-                        tmp.write_text(json.dumps(record))
+            todo = [s for s in settings if force or cache.check(keys[s]) is not None]
+            with cache.locks(keys[s] for s in todo):  # another run may be making them: wait, then look again
+                todo = [s for s in todo if cache.must_make(keys[s], force)]
+                if todo:
+                    log(f"{task}/{modality}: restart {detector} seed {seed} ({', '.join(todo)}), {n_episodes} episodes")
+                    jobs = [RestartJob(sets.policy_path, str(det_path), task, modality, es, tuple(todo), tau.value,
+                                       horizon, p, max_restarts, with_image) for es in episode_seeds]
+                    start = time.perf_counter()
+                    results = run_parallel(restart_job, jobs, workers=workers,
+                                           description=f"restart {task}/{modality}/{detector}")
+                    wall = time.perf_counter() - start
+                    for i, s in enumerate(todo):
+                        record = {"task": task, "modality": modality, "detector": detector, "seed": seed,
+                                  "setting": s, "tau": tau.value, "tau_reason": tau.reason, "wall_seconds": wall,
+                                  "settings_run_together": list(todo), "episodes": [r[i] for r in results]}
+                        cache.publish(keys[s], lambda tmp, text=json.dumps(record): tmp.write_text(text))
             rows = []
             for s in settings:
                 record = json.loads(keys[s].read_text())

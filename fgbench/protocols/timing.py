@@ -31,7 +31,7 @@ import numpy as np
 
 from fgbench import cache, metrics as M
 from fgbench.errors import FgbenchError
-from fgbench.hdf5io import atomic_path
+from fgbench.cache import atomic_path
 from fgbench.profile import Profile
 from fgbench.taskspec import IN_DOMAIN, get_task
 
