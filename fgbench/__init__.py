@@ -10,10 +10,9 @@ __version__ = "0.1.0"
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-# OpenMP threads (torch's) that wait for work sleep instead of spinning. Spinning wins a little
-# alone but loses badly when two processes share the cores: measured here, a policy training took
-# 6.7 s alone and 44 s beside a second one with spinning threads, 9.2 s with sleeping ones (7.9 s
-# alone). Must be set before torch loads its OpenMP runtime; a user's own setting is kept.
+# torch's OpenMP threads sleep while they wait for work instead of spinning: spinning threads of
+# two processes sharing the cores keep each other off them (a training 7x slower instead of 1.4x;
+# docs/experiments.md). Set before torch loads its OpenMP runtime; a user's own setting is kept.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 # torch's optimisers import torch._dynamo, which loads triton's libtriton.so when triton is

@@ -47,7 +47,7 @@ GROUP_ORDER = ["latency", "overhead", "throughput", "rendering", "training", "sc
 MODULE_GROUPS = {  # for rows of skipped or failed tests, which carry no extra_info
     "test_detector_latency": "latency", "test_monitoring_overhead": "overhead",
     "test_rollout_throughput": "throughput", "test_rendering": "rendering", "test_training": "training",
-    "test_scaling": "scaling",
+    "test_scaling": "scaling", "test_sharing": "training",
 }
 COLUMNS = ["group", "id", "figure", "value", "unit", "kind", "baseline", "ratio", "baseline_2", "ratio_2", "target", "met",
            "status", "notes", "peak_rss_mb", "peak_rss_growth_mb", "worker_peak_rss_mb", "rounds", "round_median_s",
@@ -240,8 +240,21 @@ def run_bench(quick: bool = False, select: str | None = None, out: Path | None =
            **provenance()}
     for r in rows:
         r.update(run)
-    write_csv(rows, out)
+    kept = _rows_not_remeasured(out, rows) if select else []
+    write_csv(kept + rows, out)
     return out, rows, rc
+
+
+def _rows_not_remeasured(path: Path, rows: list[dict]) -> list[dict]:
+    """The rows of an earlier table at `path` whose figures this (selective) run did not measure:
+    `-k` updates its figures and keeps the others, each row with its own run's provenance."""
+    import pandas as pd
+
+    if not path.exists():
+        return []
+    old = pd.read_csv(path, keep_default_na=False)
+    ids = {r["id"] for r in rows}
+    return [r for r in old.to_dict("records") if r["id"] not in ids]
 
 
 def write_csv(rows: list[dict], path: Path) -> Path:

@@ -160,6 +160,9 @@ def test_bench_command_writes_the_csv_with_load_and_provenance(tmp_path, monkeyp
 
     monkeypatch.setattr(bench, "run_pytest", fake_pytest)
     out = tmp_path / "bench.csv"
+    # an earlier run's table: -k replaces the figures it measures and keeps the others
+    pd.DataFrame([{"group": "scaling", "id": "other/kept", "value": 1.5, "git_commit": "earlier"},
+                  {"group": "latency", "id": "latency/fg", "value": 99.0, "git_commit": "earlier"}]).to_csv(out, index=False)
     result = CliRunner().invoke(app, ["bench", "--quick", "-k", "latency", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert calls == {"quick": True, "select": "latency"}
@@ -169,7 +172,11 @@ def test_bench_command_writes_the_csv_with_load_and_provenance(tmp_path, monkeyp
     for col in ("loadavg_start_1m", "loadavg_start_5m", "loadavg_start_15m", "loadavg_end_1m", "cpus", "quick",
                 "git_commit", "created", "torch", "mujoco", "cpu_model"):
         assert col in df.columns
+    kept = df[df.id == "other/kept"]
+    assert len(kept) == 1 and kept.value.iloc[0] == 1.5 and kept.git_commit.iloc[0] == "earlier"
+    df = df[df.id != "other/kept"]
     assert df.quick.all() and (df.cpu_model == "Test CPU").all()
+    assert (df.id == "latency/fg").sum() == 1
     row = df.set_index("id").loc["latency/fg"]
     assert row.value == pytest.approx(0.8) and row.ratio == pytest.approx(8.0) and row.met == "yes"
     assert not list(tmp_path.glob(".bench.csv.*"))  # written atomically, nothing left behind
