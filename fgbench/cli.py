@@ -38,6 +38,10 @@ def main(
         None, "--address", help="Ray cluster to join (auto, host:port; implies --backend ray; default: a local "
                                 "Ray instance) (FGBENCH_RAY_ADDRESS)."
     ),
+    sim: Optional[str] = typer.Option(
+        None, "--sim", help="Control step: fast (compiled OSC substeps, default) or reference (robosuite's own "
+                            "env.step) (FGBENCH_SIM; a profile's `sim` key when neither is given)."
+    ),
 ) -> None:
     from fgbench.provenance import git_commit
     from fgbench.taskspec import load_task_file
@@ -53,6 +57,11 @@ def main(
     from fgbench.parallel import set_backend
 
     _guard(set_backend, backend or ("ray" if address else None), address)  # neither: FGBENCH_BACKEND decides
+    if sim is not None:  # an environment variable, so worker processes take the same path
+        os.environ["FGBENCH_SIM"] = sim.strip().lower()
+    from fgbench.envs import default_sim
+
+    _guard(default_sim)  # an unknown path fails now, with a one-line error
 
 
 def _guard(fn, *args, **kwargs):
@@ -277,6 +286,7 @@ def run(
     from fgbench.taskspec import MODALITIES
 
     prof = _guard(PROFILES.get, profile)
+    prof.apply_sim()
     if not all_ and not task:
         err_console.print("error: give --task (one of: " + ", ".join(_task_names()) + ") or --all")
         raise typer.Exit(2)
@@ -377,6 +387,7 @@ def restart(
     from fgbench.protocols.restart import run_restart, summary
 
     prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
+    prof.apply_sim()
     with _run_log(prof.name):
         path = _guard(run_restart, task, modality, detector or ["failguard"], prof,
                       seeds=None if seeds is None else list(range(seeds)), settings=setting or ["paper"],
@@ -407,6 +418,7 @@ def timing(
     from fgbench.protocols.timing import run_timing, summary
 
     prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
+    prof.apply_sim()
     with _run_log(prof.name):
         path = _guard(run_timing, task, modality, detector or list(prof.detectors), prof,
                       seeds=None if seeds is None else list(range(seeds)), shift=shift, slip=slip or None, n=n,
@@ -432,6 +444,7 @@ def ablate(
     from fgbench.protocols.ablation import run_ablation
 
     prof = _guard(PROFILES.get, profile)
+    prof.apply_sim()
     with _run_log(prof.name):
         path = _guard(run_ablation, task, modality, prof, ablations=ablation,
                       seeds=None if seeds is None else list(range(seeds)), workers=workers, force=force, log=_log)

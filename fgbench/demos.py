@@ -29,13 +29,13 @@ from __future__ import annotations
 import pickle
 import shutil
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from fgbench import cache
-from fgbench.envs import EnvConfig, TaskEnv, render_key
+from fgbench.envs import EnvConfig, TaskEnv, default_sim, render_key
 from fgbench.errors import FgbenchError
 from fgbench.experts import get_expert
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
@@ -66,6 +66,11 @@ class DemoConfig:
     # most steps a gripper command change is executed late (the recorded action stays on time);
     # None = the task file's `[demos] gripper_delay`, else 0
     gripper_delay: int | None = None
+    sim: str = field(default_factory=default_sim)  # control-step path: "fast" or "reference" (fgbench.envs)
+
+    @property
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(self.task, self.variant, self.modality, sim=self.sim)
 
     def resolved(self) -> "DemoConfig":
         """The same config with `action_noise`, `gripper_delay`, `post_success_steps` and
@@ -92,7 +97,7 @@ class DemoConfig:
 
 
 # Fields added to DemoConfig after demos were first cached, with their no-op values.
-_ADDED_FIELDS = {"action_noise": 0.0, "post_success_steps": POST_SUCCESS_STEPS, "gripper_delay": 0}
+_ADDED_FIELDS = {"action_noise": 0.0, "post_success_steps": POST_SUCCESS_STEPS, "gripper_delay": 0, "sim": "reference"}
 
 # The gripper dim of each 7-d OSC_POSE arm action gets no noise (a flicker of the fingers would
 # drop the object rather than teach a recovery).
@@ -200,7 +205,7 @@ def run_expert_episode(job: tuple) -> tuple[int, Episode | None, float]:
 
 
 def demo_path(config: DemoConfig) -> Path:
-    renders = render_key(EnvConfig(config.task, config.variant, config.modality))
+    renders = render_key(config.env_config)
     return cache.artifact_path("demos", f"{config.task}-{config.modality}", config.hashed(),
                                _expert_version(config.task), *renders)
 
@@ -229,7 +234,7 @@ def generate_demos(config: DemoConfig, workers: int | None = None, out: Path | N
 
 def _make_demos(config: DemoConfig, path: Path, workers: int | None, force: bool) -> dict:
     """Write `config`'s demos file at `path` (under the demos' cache lock); returns what it measured."""
-    env_config = EnvConfig(config.task, config.variant, config.modality)
+    env_config = config.env_config
     store = attempts_dir(config)
     if force:
         shutil.rmtree(store, ignore_errors=True)
@@ -286,10 +291,11 @@ def attempts_dir(config: DemoConfig) -> Path:
     by how many demos are wanted, so any `n` reuses them."""
     c = config.resolved()
     decides = {k: getattr(c, k) for k in ("task", "variant", "modality", "action_noise", "post_success_steps")}
-    if c.gripper_delay:  # absent at 0, so attempts checkpointed before the field existed keep their key
-        decides["gripper_delay"] = c.gripper_delay
+    for name in ("gripper_delay", "sim"):  # absent at their no-op value: older attempts keep their key
+        if getattr(c, name) != _ADDED_FIELDS[name]:
+            decides[name] = getattr(c, name)
     return cache.artifact_path("demos", f"{c.task}-{c.modality}-attempts", decides, _expert_version(c.task),
-                               *render_key(EnvConfig(c.task, c.variant, c.modality)), suffix="")
+                               *render_key(c.env_config), suffix="")
 
 
 def _load_attempts(store: Path) -> list[tuple[int, Episode | None, float]]:

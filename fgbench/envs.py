@@ -12,7 +12,7 @@ import fnmatch
 import json
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import fgbench  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
@@ -22,6 +22,23 @@ from fgbench.errors import FgbenchError, SpecError
 from fgbench.taskspec import MaterialChange, PlacementChange, TaskSpec, VariantSpec, get_task
 
 CONTROL_FREQ = 20  # Hz, as robomimic collected its data
+SIM_PATHS = ("fast", "reference")  # fgbench.fastcontrol's control step, or robosuite's own env.step
+_fallbacks_told: set = set()  # (env name, reason) already said in this process
+
+
+def sim_key(sim: str | None = None) -> tuple:
+    """What a cache key made from environments stepped on `sim` (default: default_sim()) adds:
+    nothing on robosuite's own path, so artifacts made before the fast path existed keep their keys."""
+    sim = default_sim() if sim is None else sim
+    return () if sim == "reference" else ({"sim": sim},)
+
+
+def default_sim() -> str:
+    """The control-step path environments take unless told: FGBENCH_SIM (the CLI's `--sim`), else "fast"."""
+    sim = os.environ.get("FGBENCH_SIM", "").strip().lower() or "fast"
+    if sim not in SIM_PATHS:
+        raise FgbenchError(f"FGBENCH_SIM (--sim) {sim!r} unknown; choose from {', '.join(SIM_PATHS)}")
+    return sim
 
 
 def import_robosuite():
@@ -170,6 +187,7 @@ class EnvConfig:
     modality: str = "low_dim"
     record_frames: bool = False  # also render `frame_camera` (for image-based detectors)
     fast_render: bool = True
+    sim: str = field(default_factory=default_sim)  # "fast" or "reference" (SIM_PATHS)
 
 
 class TaskEnv:
@@ -215,8 +233,34 @@ class TaskEnv:
             raise
         self._robosuite_version = robosuite.__version__
         self.action_dim = int(self.env.action_dim)
+        self._fast = self._fast_step(config.sim)
         self.seed: int | None = None
         self._last_obs: dict | None = None
+
+    def _fast_step(self, sim: str):
+        """The compiled control step if `sim` asks for it and this environment allows it; None
+        means robosuite's own env.step (with a one-line notice, once, when "fast" was asked for)."""
+        from fgbench.fastcontrol import FastStep, unsupported_reason
+
+        if sim not in SIM_PATHS:
+            raise FgbenchError(f"sim {sim!r} unknown; choose from {', '.join(SIM_PATHS)}")
+        if sim == "reference":
+            return None
+        reason = unsupported_reason(self.env)
+        if reason is None:
+            return FastStep(self.env)
+        if (self.env_name, reason) not in _fallbacks_told:
+            _fallbacks_told.add((self.env_name, reason))
+            from fgbench.cache import notice
+
+            notice(f"{self.config.task}: the fast control step does not support this environment ({reason}); "
+                   "it runs robosuite's own env.step")
+        return None
+
+    @property
+    def sim_path(self) -> str:
+        """The control-step path this environment takes: "fast" or "reference"."""
+        return "reference" if self._fast is None else "fast"
 
     # -- episode control -------------------------------------------------------------------------
     def reset(self, seed: int) -> dict[str, np.ndarray]:
@@ -232,7 +276,7 @@ class TaskEnv:
         if action.shape != (self.action_dim,):
             raise FgbenchError(f"action has shape {action.shape}; {self.config.task} takes ({self.action_dim},)")
         bind_render_context(self.env.sim)
-        raw, reward, _, _ = self.env.step(action)
+        raw, reward, _, _ = (self._fast.step if self._fast is not None else self.env.step)(action)
         return self._observe(raw), float(reward), self.is_success()
 
     def refresh(self) -> dict[str, np.ndarray]:
@@ -329,6 +373,7 @@ def env_args(config: EnvConfig) -> dict:
             "variant": config.variant,
             "modality": config.modality,
             "fast_render": config.fast_render,
+            "sim": config.sim,
         },
     }
 

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from fgbench.errors import FgbenchError
 from fgbench.cache import atomic_path
+from fgbench.errors import FgbenchError
 
 SECTIONS = ("detection", "ablation", "restart", "timing")
 

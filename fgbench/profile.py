@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import tomllib
 from dataclasses import dataclass, field, fields
 from importlib import resources
@@ -23,6 +25,7 @@ class Profile:
     calib_rollouts: int = 40  # in-domain rollouts; their successes calibrate the threshold
     test_rollouts: int = 30  # per condition
     record_frames: bool = False  # detector-camera frames for low_dim rollouts (image detectors need them)
+    sim: str | None = None  # control-step path, "fast" or "reference"; None: --sim / FGBENCH_SIM, else fast
     alpha: float = 0.05  # nominal false-alarm rate of the calibrated threshold
     # Diagnostic, not the headline: AUROC/AUPRC also with the first `warmup_steps` steps left out of
     # the max, and the fraction of rollouts whose max falls in them (0 = skip). Partial windows and
@@ -69,7 +72,15 @@ class Profile:
         profile = cls(**values, source=source)
         for entries in (profile.ablation_cells, profile.restart_cells, profile.timing_cells):
             cls.cells(entries)  # a malformed cell fails when the profile loads, not an hour into a run
+        if profile.sim is not None and profile.sim not in ("fast", "reference"):
+            raise SpecError(f"{source}: sim {profile.sim!r} unknown; choose from fast, reference")
         return profile
+
+    def apply_sim(self) -> None:
+        """Make this profile's `sim` the control-step path of this process and its workers, unless
+        the user chose one (--sim, FGBENCH_SIM)."""
+        if self.sim is not None and not os.environ.get("FGBENCH_SIM"):
+            os.environ["FGBENCH_SIM"] = self.sim
 
     def with_overrides(self, **overrides) -> "Profile":
         from dataclasses import replace

@@ -10,6 +10,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from fgbench.envcheck import versions
+from fgbench.envs import default_sim
 
 
 @lru_cache(maxsize=1)
@@ -57,4 +58,5 @@ def provenance() -> dict:
         "torch": v["torch"],
         "numpy": v["numpy"],
         "cpu": cpu(),
+        "sim": default_sim(),  # the control-step path asked for (rollout files record the one taken)
     }

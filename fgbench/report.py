@@ -28,8 +28,8 @@ import numpy as np
 import pandas as pd
 
 from fgbench import cache
-from fgbench.errors import FgbenchError
 from fgbench.cache import atomic_path
+from fgbench.errors import FgbenchError
 
 MAX_TSNE_STEPS = 200  # per rollout in Figure 5; longer rollouts are subsampled evenly
 MAX_SHELL_STEPS = 120  # positive steps in Figure 7 (each with c negatives)

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from fgbench import cache
 from fgbench.data import Rollout
-from fgbench.envs import EnvConfig, TaskEnv, env_args, render_key
+from fgbench.envs import EnvConfig, TaskEnv, default_sim, env_args, render_key
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
 from fgbench.policy import BCPolicy, load_policy
@@ -38,10 +38,23 @@ class CollectConfig:
     horizon: int | None = None  # default: the task's
     record_frames: bool = True  # detector-camera frames, also for low_dim policies
     disturbance: str | None = None  # a disturbance of the task file, applied on top of the variant
+    sim: str = field(default_factory=default_sim)  # control-step path: "fast" or "reference" (fgbench.envs)
 
     @property
     def condition(self) -> str:
         return self.variant + (f"+{self.disturbance}" if self.disturbance else "")
+
+    @property
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(self.task, self.variant, self.modality, record_frames=self.record_frames, sim=self.sim)
+
+    def hashed(self) -> dict:
+        """What the cache key holds: every field, but `sim` only off robosuite's own path, so
+        rollouts collected before the fast path existed keep their keys."""
+        d = asdict(self)
+        if d["sim"] == "reference":
+            del d["sim"]
+        return d
 
 
 def displace(env: TaskEnv, joint: str, offset) -> dict:
@@ -74,8 +87,7 @@ def _worker_state(policy_path: str, env_config: EnvConfig) -> tuple[BCPolicy, Ta
 
 def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
     policy_path, policy_hash, config, seed = job
-    env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
-    policy, env = _worker_state(policy_path, env_config)
+    policy, env = _worker_state(policy_path, config.env_config)
     horizon = config.horizon or env.spec.horizon
     start = time.perf_counter()
     obs = env.reset(seed)
@@ -134,6 +146,7 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
             "action_dim": len(action),
             "seed": seed,
             "policy_hash": policy_hash,
+            "sim": env.sim_path,  # the path taken: "reference" where the fast step does not apply
             "seconds": time.perf_counter() - start,
         },
     )
@@ -141,8 +154,8 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
 
 def rollout_path(policy_path: Path, config: CollectConfig) -> Path:
     name = f"{config.task}-{config.modality}-{config.condition}"
-    env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
-    return cache.artifact_path("rollouts", name, config, cache.file_hash(policy_path), *render_key(env_config))
+    return cache.artifact_path("rollouts", name, config.hashed(), cache.file_hash(policy_path),
+                               *render_key(config.env_config))
 
 
 def collect(policy_path: str | Path, config: CollectConfig, workers: int | None = None, out: Path | None = None,
@@ -170,9 +183,8 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
                                 rate=lambda ep: f"{len(ep) / ep.attrs['seconds']:.0f} steps/s")
         # wall-clock seconds go in the entry's record, not the file: the same rollouts are the same bytes
         seconds = [round(float(ep.attrs.pop("seconds")), 4) for ep in episodes]
-        env_config = EnvConfig(config.task, config.variant, config.modality, record_frames=config.record_frames)
         n_success = sum(bool(ep.attrs["success"]) for ep in episodes)
-        write_dataset(tmp, episodes, env_args(env_config),
+        write_dataset(tmp, episodes, env_args(config.env_config),
                       attrs={"config": asdict(config), "policy_hash": phash, "successes": n_success,
                              "policy_path": str(policy_path)},
                       link_frames_to=f"{spec.frame_camera}_image")

@@ -38,9 +38,10 @@ import numpy as np
 
 from fgbench import cache, metrics as M
 from fgbench.protocols.detection import calibrated_detector, load_detector_payload  # noqa: F401 (workers, tests)
-from fgbench.data import Frame
-from fgbench.errors import FgbenchError
 from fgbench.cache import atomic_path
+from fgbench.data import Frame
+from fgbench.envs import sim_key
+from fgbench.errors import FgbenchError
 from fgbench.profile import Profile
 from fgbench.taskspec import DisturbanceSpec, get_task
 
@@ -443,7 +444,8 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
                 log(f"warning: {detector} seed {seed}: tau = {tau.value} ({tau.reason}); the monitor never fires")
             keys = {s: cache.artifact_path(
                 "restarts", f"{task}-{modality}-{detector}-s{seed}-{s}", cache.file_hash(det_path), protocol_code,
-                episode_seeds, p, max_restarts, horizon, spec.disturbances, suffix=".json") for s in settings}
+                episode_seeds, p, max_restarts, horizon, spec.disturbances, *sim_key(), suffix=".json")
+                for s in settings}
             todo = [s for s in settings if force or cache.check(keys[s]) is not None]
             with cache.locks(keys[s] for s in todo):  # another run may be making them: wait, then look again
                 todo = [s for s in todo if cache.must_make(keys[s], force)]

@@ -30,8 +30,8 @@ from typing import Sequence
 import numpy as np
 
 from fgbench import cache, metrics as M
-from fgbench.errors import FgbenchError
 from fgbench.cache import atomic_path
+from fgbench.errors import FgbenchError
 from fgbench.profile import Profile
 from fgbench.taskspec import IN_DOMAIN, get_task
 

@@ -1,0 +1,249 @@
+"""A compiled control step for robosuite's BASIC composite controller (OSC arms, simple grippers).
+
+robosuite runs its whole Python controller path (`Robot.control` -> composite controller ->
+`OSC.run_controller`) on every physics substep of a control step, recomputing each site
+Jacobian several times per substep, so the physics is a small part of an `env.step`. `FastStep`
+keeps robosuite for everything that happens once per control step: the policy substep (where each
+controller sets its goal from the action), the observables, reward and success. It computes the
+torques of the other substeps itself, with robosuite's formulas: one `mj_jacSite` per arm and one
+`mj_fullM`, then the operational-space law in one numba function (`_osc_torques`). The trajectories
+are robosuite's (tests/test_fastcontrol.py: torques to 1e-8, joint positions after 50 steps to 1e-6).
+
+`unsupported_reason(env)` says why an environment must take robosuite's own step instead (another
+controller, an interpolator, a mobile base, full physics); `TaskEnv` then falls back with a notice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numba
+import numpy as np
+
+NULLSPACE_KP = 10.0  # robosuite's nullspace_torques default gain (its OSC passes none)
+
+
+def unsupported_reason(env) -> str | None:
+    """None if `FastStep` reproduces `env.step` for this robosuite environment, else why not."""
+    from robosuite.controllers.composite.composite_controller import CompositeController
+    from robosuite.controllers.parts.arm.osc import OperationalSpaceController
+    from robosuite.controllers.parts.gripper.simple_grip import SimpleGripController
+    from robosuite.robots.fixed_base_robot import FixedBaseRobot
+
+    if not env.lite_physics:
+        return "lite_physics is off (robosuite then runs sim.forward() and a full step per substep)"
+    for robot in env.robots:
+        name = f"robot {robot.idn} ({robot.name})"
+        if not isinstance(robot, FixedBaseRobot):
+            return f"{name} is a {type(robot).__name__}, not a fixed-base robot"
+        if type(robot.composite_controller) is not CompositeController:
+            return f"{name} uses the {type(robot.composite_controller).__name__} composite controller, not BASIC's"
+        for part, controller in robot.part_controllers.items():
+            enabled = robot._enabled_parts.get(part, False)
+            if part in robot.arms:
+                if not isinstance(controller, OperationalSpaceController):
+                    return f"{name}'s {part} arm runs {type(controller).__name__}, not OSC"
+                if controller.impedance_mode != "fixed" or controller.input_type != "delta":
+                    return (f"{name}'s {part} arm: OSC with impedance_mode {controller.impedance_mode!r} and "
+                            f"input_type {controller.input_type!r} (supported: 'fixed', 'delta')")
+                if controller.interpolator_pos is not None or controller.interpolator_ori is not None:
+                    return f"{name}'s {part} arm interpolates its goal"
+                if controller.input_ref_frame not in ("base", "world"):
+                    return f"{name}'s {part} arm takes actions in frame {controller.input_ref_frame!r}"
+            elif part in robot.composite_controller.grippers:
+                if not isinstance(controller, SimpleGripController) or controller.interpolator is not None:
+                    return f"{name}'s {part} runs {type(controller).__name__} with an interpolator"
+            elif enabled:
+                return f"{name} has an enabled {part} part, which the fast step does not drive"
+    return None
+
+
+@dataclass
+class _Arm:
+    """What one arm's substep needs, fixed for a sim (ids, indices, limits) or a control step (goal)."""
+    controller: object
+    site: int
+    dofs: np.ndarray  # qvel (and mass-matrix) indices of the arm's joints
+    qpos_index: np.ndarray
+    actuators: np.ndarray  # ctrl indices of the arm's torque actuators
+    ctrl_low: np.ndarray
+    ctrl_high: np.ndarray
+    jacp: np.ndarray  # 3 x nv work arrays for mj_jacSite
+    jacr: np.ndarray
+
+
+class FastStep:
+    """`env.step(action)` of a robosuite environment that `unsupported_reason` accepts, with the
+    substeps after the policy substep computed by `_osc_torques`. Handles are taken again after
+    each hard reset (which rebuilds the sim and every controller)."""
+
+    def __init__(self, env):
+        self.env = env
+        self._sim = None
+        self._arms: list[_Arm] = []
+        self._mass = np.zeros((0, 0))
+
+    def _bind(self) -> None:
+        env = self.env
+        sim = env.sim
+        m = sim.model._model
+        self._arms = []
+        for robot in env.robots:
+            for arm in robot.arms:
+                c = robot.part_controllers[arm]
+                actuators = np.asarray(robot._ref_actuators_indexes_dict[arm], dtype=np.int64)
+                self._arms.append(_Arm(
+                    controller=c, site=sim.model.site_name2id(c.ref_name),
+                    dofs=np.asarray(c.qvel_index, dtype=np.int64), qpos_index=np.asarray(c.qpos_index, dtype=np.int64),
+                    actuators=actuators, ctrl_low=m.actuator_ctrlrange[actuators, 0].copy(),
+                    ctrl_high=m.actuator_ctrlrange[actuators, 1].copy(),
+                    jacp=np.zeros((3, m.nv)), jacr=np.zeros((3, m.nv))))
+                self._check_fixed_base(sim, c)
+        self._mass = np.zeros((m.nv, m.nv))
+        self._substeps = int(env.control_timestep / env.model_timestep)
+        self._sim = sim
+
+    @staticmethod
+    def _check_fixed_base(sim, controller) -> None:
+        """robosuite subtracts the base centre site's velocity; on a fixed base it is exactly zero,
+        which `_osc_torques` relies on."""
+        m, d = sim.model._model, sim.data._data
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        site = sim.model.site_name2id(f"{controller.naming_prefix}{controller.part_name}_center")
+        mujoco.mj_jacSite(m, d, jacp, jacr, site)
+        if jacp.any() or jacr.any():
+            raise RuntimeError(f"{controller.naming_prefix}{controller.part_name}_center moves with the joints: "
+                               "the fast step assumes a fixed base")
+
+    def step(self, action: np.ndarray):
+        """What robosuite's `MujocoEnv.step(action)` returns: (observations, reward, done, info)."""
+        env = self.env
+        if env.done:
+            raise ValueError("executing action in terminated episode")
+        if env.sim is not self._sim:
+            self._bind()
+        env.timestep += 1
+        sim = env.sim
+        m, d = sim.model._model, sim.data._data
+        # the policy substep: robosuite's own path, which sets every controller's goal from the action
+        sim.step1()
+        env._pre_action(action, policy_step=True)
+        sim.step2()
+        env._update_observables()
+        goals = [_world_goal(arm.controller) for arm in self._arms]
+        for _ in range(self._substeps - 1):
+            mujoco.mj_step1(m, d)
+            mujoco.mj_fullM(m, self._mass, d.qM)
+            for arm, (goal_pos, goal_ori) in zip(self._arms, goals):
+                mujoco.mj_jacSite(m, d, arm.jacp, arm.jacr, arm.site)
+                c = arm.controller
+                _osc_torques(arm.jacp, arm.jacr, arm.dofs, arm.qpos_index, self._mass, d.qpos, d.qvel, d.qfrc_bias,
+                             d.site_xpos[arm.site], d.site_xmat[arm.site], goal_pos, goal_ori, c.kp, c.kd,
+                             c.initial_joint, c.uncoupling, NULLSPACE_KP, arm.actuators, arm.ctrl_low,
+                             arm.ctrl_high, d.ctrl)
+            mujoco.mj_step2(m, d)
+            env._update_observables()
+        env.cur_time += env.control_timestep
+        reward, done, info = env._post_action(action)
+        return env._get_observations(), reward, done, info
+
+
+def _world_goal(controller) -> tuple[np.ndarray, np.ndarray]:
+    """The arm's goal pose in the world frame, as OSC.run_controller computes it (without an
+    interpolator): constant over a control step, since the goal and a fixed base do not move."""
+    if controller.input_ref_frame == "base":
+        return (controller.origin_pos + np.dot(controller.origin_ori, controller.goal_pos),
+                np.ascontiguousarray(np.dot(controller.origin_ori, controller.goal_ori)))
+    return np.asarray(controller.goal_pos, dtype=np.float64), np.ascontiguousarray(controller.goal_ori, dtype=np.float64)
+
+
+@numba.njit(cache=True)
+def _osc_torques(jacp, jacr, dofs, qpos_index, full_mass, qpos, qvel, qfrc_bias, site_pos, site_mat,
+                 goal_pos, goal_ori, kp, kd, initial_joint, uncouple, nullspace_kp, actuators, ctrl_low, ctrl_high,
+                 ctrl):
+    """One substep of robosuite's OSC for one arm (OperationalSpaceController.run_controller with
+    opspace_matrices and nullspace_torques), its torques clipped to the actuators' ctrlrange and
+    written into `ctrl`. `site_mat` is the grip site's row-major 3x3 orientation."""
+    n = dofs.shape[0]
+    j_full = np.empty((6, n))
+    j_pos, j_ori = np.empty((3, n)), np.empty((3, n))  # the rows of j_full, contiguous for BLAS
+    for k in range(n):
+        for r in range(3):
+            j_pos[r, k] = j_full[r, k] = jacp[r, dofs[k]]
+            j_ori[r, k] = j_full[3 + r, k] = jacr[r, dofs[k]]
+    j_full_t = np.ascontiguousarray(j_full.T)
+    mass = np.empty((n, n))
+    for a in range(n):
+        for b in range(n):
+            mass[a, b] = full_mass[dofs[a], dofs[b]]
+    pos_vel = jacp @ qvel  # the site's velocity, as robosuite's get_site_xvelp computes it
+    ori_vel = jacr @ qvel
+    current = site_mat.reshape((3, 3))
+    ori_error = 0.5 * (np.cross(current[:, 0], goal_ori[:, 0]) + np.cross(current[:, 1], goal_ori[:, 1])
+                       + np.cross(current[:, 2], goal_ori[:, 2]))
+    force = (goal_pos - site_pos) * kp[0:3] + (-pos_vel) * kd[0:3]
+    torque = ori_error * kp[3:6] + (-ori_vel) * kd[3:6]
+
+    mass_inv = np.linalg.inv(mass)  # as robosuite inverts it: another factorisation differs by more than 1e-8
+    lambda_full = _spd_pinv(j_full @ mass_inv @ j_full_t)
+    if uncouple:
+        wrench = np.concatenate((_spd_pinv(j_pos @ mass_inv @ np.ascontiguousarray(j_pos.T)) @ force,
+                                 _spd_pinv(j_ori @ mass_inv @ np.ascontiguousarray(j_ori.T)) @ torque))
+    else:
+        wrench = lambda_full @ np.concatenate((force, torque))
+    joint_vel = np.empty(n)
+    joint_pos = np.empty(n)
+    bias = np.empty(n)
+    for k in range(n):
+        joint_vel[k] = qvel[dofs[k]]
+        joint_pos[k] = qpos[qpos_index[k]]
+        bias[k] = qfrc_bias[dofs[k]]
+    torques = j_full_t @ wrench + bias
+    j_bar = mass_inv @ j_full_t @ lambda_full
+    nullspace = np.eye(n) - j_bar @ j_full
+    pose_torques = mass @ (nullspace_kp * (initial_joint - joint_pos) - np.sqrt(nullspace_kp) * 2 * joint_vel)
+    torques += np.ascontiguousarray(nullspace.T) @ pose_torques
+    for k in range(n):
+        ctrl[actuators[k]] = min(max(torques[k], ctrl_low[k]), ctrl_high[k])
+    return torques
+
+
+# Below this ratio of its smallest to largest Cholesky pivot a matrix goes to np.linalg.pinv, the
+# SVD robosuite takes: on worse-conditioned matrices the two differ by more than 1e-8 N m in torque
+# (1e-3 let 1.7e-8 through on random joint states; docs/experiments.md).
+_WELL_CONDITIONED = 5e-2
+
+
+@numba.njit(cache=True)
+def _spd_pinv(a):
+    """np.linalg.pinv of a symmetric positive (semi)definite matrix: its inverse through a Cholesky
+    factorisation when that is well conditioned (the same matrix there, and several times cheaper
+    than an SVD at these sizes), else the SVD pseudo-inverse itself."""
+    n = a.shape[0]
+    low = np.zeros((n, n))
+    smallest, largest = np.inf, 0.0
+    for j in range(n):
+        d = a[j, j]
+        for k in range(j):
+            d -= low[j, k] * low[j, k]
+        if d <= 0.0:
+            return np.linalg.pinv(a)
+        smallest, largest = min(smallest, d), max(largest, d)
+        low[j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            v = a[i, j]
+            for k in range(j):
+                v -= low[i, k] * low[j, k]
+            low[i, j] = v / low[j, j]
+    if smallest < _WELL_CONDITIONED * largest:
+        return np.linalg.pinv(a)
+    inv_low = np.zeros((n, n))  # L^-1 by forward substitution; a^-1 = L^-T L^-1
+    for j in range(n):
+        inv_low[j, j] = 1.0 / low[j, j]
+        for i in range(j + 1, n):
+            v = 0.0
+            for k in range(j, i):
+                v -= low[i, k] * inv_low[k, j]
+            inv_low[i, j] = v / low[i, i]
+    return inv_low.T @ inv_low
