@@ -23,13 +23,15 @@ POLICY_CONFIG_HASHES = {"lift": "23cc7c19b5f00129", "can": "8ecd603ecde3bf72"}
 
 @pytest.mark.parametrize("task", ["can"])
 def test_default_cache_keys_are_unchanged(task):
-    config = DemoConfig(task)
+    # on robosuite's own control step, which made every demo before the fast one existed
+    config = DemoConfig(task, sim="reference")
     assert cache.config_hash(config.hashed()) == DEMO_CONFIG_HASHES[task]
-    assert cache.config_hash(DemoConfig(task, action_noise=0.0).hashed()) == DEMO_CONFIG_HASHES[task]
-    assert cache.config_hash(DemoConfig(task, post_success_steps=demos.POST_SUCCESS_STEPS).hashed()) \
-        == DEMO_CONFIG_HASHES[task]
+    assert cache.config_hash(DemoConfig(task, action_noise=0.0, sim="reference").hashed()) == DEMO_CONFIG_HASHES[task]
+    assert cache.config_hash(DemoConfig(task, post_success_steps=demos.POST_SUCCESS_STEPS,
+                                        sim="reference").hashed()) == DEMO_CONFIG_HASHES[task]
+    assert demo_path(DemoConfig(task, sim="fast")) != demo_path(config)  # the fast path has demos of its own
     # the demo path hashes exactly what it hashed before: the old fields, then the expert's version
-    added = ("action_noise", "post_success_steps", "gripper_delay")
+    added = ("action_noise", "post_success_steps", "gripper_delay", "sim")
     old_fields = {k: v for k, v in asdict(config.resolved()).items() if k not in added}
     assert old_fields["max_attempts_factor"] == 3  # resolved from the task file's default
     assert demo_path(config) == cache.artifact_path("demos", f"{task}-low_dim", old_fields,
