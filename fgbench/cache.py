@@ -309,6 +309,8 @@ def _why_stale(lock: Path, owner: dict | None) -> str | None:
         return f"it names no owner and is {age:.0f} s old" if age > STALE_SECONDS else None
     if owner.get("host") == socket.gethostname():
         pid = int(owner.get("pid", -1))
+        if pid <= 0:
+            return f"it names no process ({pid})"
         try:
             os.kill(pid, 0)
         except ProcessLookupError:
@@ -433,10 +435,23 @@ def entries(stage: str | None = None) -> list[dict]:
 
 def gc(older_than_days: float | None = None, stage: str | None = None, dry_run: bool = False,
        now: float | None = None) -> list[dict]:
-    """Delete unfinished writes and damaged entries moved aside, and (with `older_than_days`)
-    artifacts written longer ago than that; entries being made are left alone. Anything deleted
-    is recomputed by the next run that needs it. Returns what was (or would be) removed."""
+    """Delete unfinished writes, damaged entries moved aside and stale locks (of runs that are
+    gone), and (with `older_than_days`) artifacts written longer ago than that; entries being made
+    are left alone. Anything deleted is recomputed by the next run that needs it. Returns what
+    was (or would be) removed."""
     now = time.time() if now is None else now
+    root = cache_root()
+    stale = []
+    for lock_file in sorted(root.glob("*/*" + LOCK_SUFFIX)) if root.is_dir() else []:
+        if stage and lock_file.parent.name != stage:
+            continue
+        with contextlib.suppress(FileNotFoundError):
+            if _why_stale(lock_file, _read_owner(lock_file)) is not None:
+                stale.append({"stage": lock_file.parent.name, "name": lock_file.name, "path": lock_file,
+                              "bytes": lock_file.stat().st_size, "partial": False, "damaged": False, "locked": False})
+    if not dry_run:
+        for e in stale:
+            e["path"].unlink(missing_ok=True)
     doomed = [e for e in entries(stage) if not e["locked"] and (
         e["partial"] or e["damaged"] or (older_than_days is not None and now - e["mtime"] > older_than_days * 86400))]
     if not dry_run:
@@ -446,4 +461,4 @@ def gc(older_than_days: float | None = None, stage: str | None = None, dry_run: 
             else:
                 e["path"].unlink(missing_ok=True)
                 meta_path(e["path"]).unlink(missing_ok=True)
-    return doomed
+    return stale + doomed

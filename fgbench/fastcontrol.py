@@ -61,7 +61,7 @@ def unsupported_reason(env) -> str | None:
 
 @dataclass
 class _Arm:
-    """What one arm's substep needs, fixed for a sim (ids, indices, limits) or a control step (goal)."""
+    """What one arm's substeps need that is fixed for a sim: ids, indices, limits, work arrays."""
     controller: object
     site: int
     dofs: np.ndarray  # qvel (and mass-matrix) indices of the arm's joints

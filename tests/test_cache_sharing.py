@@ -102,6 +102,17 @@ def test_a_stale_lock_is_broken_with_a_notice(tmp_path, capsys, owner, age_s):
     assert not cache.lock_path(entry).exists()
 
 
+def test_gc_removes_stale_locks_and_keeps_live_ones(tmp_path, monkeypatch):
+    monkeypatch.setenv("FGBENCH_CACHE", str(tmp_path))
+    dead = _lock_owned_by(tmp_path / "rollouts" / "a-0.hdf5", {"host": socket.gethostname(), "pid": _dead_pid()})
+    live = _lock_owned_by(tmp_path / "rollouts" / "b-0.hdf5", {"host": socket.gethostname(), "pid": os.getpid(),
+                                                                "started": cache._start_time(os.getpid())})
+    (tmp_path / "rollouts" / "b-0.hdf5").write_bytes(b"being made")
+    assert [e["name"] for e in cache.gc(dry_run=True)] == [dead.name] and dead.exists()
+    cache.gc(older_than_days=0, now=time.time() + 10)
+    assert not dead.exists() and live.exists() and (tmp_path / "rollouts" / "b-0.hdf5").exists()
+
+
 def test_a_live_lock_is_waited_for(tmp_path, monkeypatch):
     monkeypatch.setattr(cache, "POLL_SECONDS", 0.05)
     entry = tmp_path / "stage" / "a-0.json"
