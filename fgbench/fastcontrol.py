@@ -185,7 +185,8 @@ def _osc_torques(jacp, jacr, dofs, qpos_index, full_mass, qpos, qvel, qfrc_bias,
     force = (goal_pos - site_pos) * kp[0:3] + (-pos_vel) * kd[0:3]
     torque = ori_error * kp[3:6] + (-ori_vel) * kd[3:6]
 
-    mass_inv = np.linalg.inv(mass)  # as robosuite inverts it: another factorisation differs by more than 1e-8
+    # as robosuite inverts it: another factorisation differs by more than 1e-8
+    mass_inv = np.ascontiguousarray(np.linalg.inv(mass))
     lambda_full = _spd_pinv(j_full @ mass_inv @ j_full_t)
     if uncouple:
         wrench = np.concatenate((_spd_pinv(j_pos @ mass_inv @ np.ascontiguousarray(j_pos.T)) @ force,
@@ -228,7 +229,7 @@ def _spd_pinv(a):
         for k in range(j):
             d -= low[j, k] * low[j, k]
         if d <= 0.0:
-            return np.linalg.pinv(a)
+            return np.ascontiguousarray(np.linalg.pinv(a))
         smallest, largest = min(smallest, d), max(largest, d)
         low[j, j] = np.sqrt(d)
         for i in range(j + 1, n):
@@ -237,7 +238,7 @@ def _spd_pinv(a):
                 v -= low[i, k] * low[j, k]
             low[i, j] = v / low[j, j]
     if smallest < _WELL_CONDITIONED * largest:
-        return np.linalg.pinv(a)
+        return np.ascontiguousarray(np.linalg.pinv(a))
     inv_low = np.zeros((n, n))  # L^-1 by forward substitution; a^-1 = L^-T L^-1
     for j in range(n):
         inv_low[j, j] = 1.0 / low[j, j]
@@ -246,4 +247,4 @@ def _spd_pinv(a):
             for k in range(j, i):
                 v -= low[i, k] * inv_low[k, j]
             inv_low[i, j] = v / low[i, i]
-    return inv_low.T @ inv_low
+    return np.ascontiguousarray(inv_low.T) @ inv_low
