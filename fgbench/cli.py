@@ -328,9 +328,10 @@ def _log(message: str) -> None:
 
 
 def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> None:
-    from fgbench.protocols.detection import run_detection, summary
-    from fgbench.runlog import stage
+    from fgbench.protocols.detection import errors, run_detection, summary
+    from fgbench.runlog import logger, stage
 
+    failed = []
     for t, mod in cells:
         with stage(f"detection {t}/{mod}"):
             path = _guard(run_detection, t, mod, detectors, prof, seeds=seed_list, workers=workers, force=force,
@@ -338,6 +339,7 @@ def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> 
         table = summary(path, t, mod)
         console.print(f"[bold]{t} / {mod}[/] (pooled test set; mean, std over seeds)  -> {path}")
         console.print(table.round(3).to_string(), highlight=False)
+        failed += [(t, mod, *e) for e in errors(path, t, mod, detectors)]
     if all_:  # the rest of the profile's grid, then the leaderboard
         from fgbench import leaderboard as lb
         from fgbench.protocols.ablation import run_ablation
@@ -362,6 +364,13 @@ def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> 
             log(f"ablation {t}/{mod} -> {path}")
         board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
         log(f"leaderboard -> {board}")
+    if failed:  # said at the end, after everything the others could compute
+        for t, mod, det, seed, why in failed:
+            logger.info("error: %s/%s %s seed %s: %s", t, mod, det, seed, why)
+            err_console.print(f"[bold red]error[/] {t}/{mod} {det} seed {seed}: {why}", highlight=False)
+        err_console.print(f"{len(failed)} detector evaluation(s) failed; their rows say `error`. Fix them and run "
+                          "again: only those are recomputed.", highlight=False)
+        raise typer.Exit(1)
 
 
 @app.command("restart")

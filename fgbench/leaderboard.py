@@ -81,11 +81,13 @@ class _Cell:
         return int(r.n_fail), int(r.n_success), bool(r.insufficient in (True, "True", 1))
 
     def not_run(self) -> dict[str, str]:
-        rows = self.df[self.df.metric == "not_run"]
-        return {k: str(g.reason.iloc[0]) for k, g in rows.groupby(self.by)}
+        """Why each detector that has no score here has none: not runnable here, or an error."""
+        rows = self.df[self.df.metric.isin(["not_run", "error"])]
+        return {k: ("error: " if (g.metric == "error").any() else "") + str(g.reason.iloc[0])
+                for k, g in rows.groupby(self.by)}
 
     def keys(self) -> list[str]:
-        return list(dict.fromkeys(self.df[~self.df.metric.isin(["not_run", "condition_skipped"])][self.by]))
+        return list(dict.fromkeys(self.df[~self.df.metric.isin(["not_run", "error", "condition_skipped"])][self.by]))
 
 
 def _best(cell: _Cell, keys: list[str], pool: str, metric: str) -> str | None:
@@ -106,7 +108,7 @@ def _detection_section(df: pd.DataFrame, ref: dict) -> list[str]:
 
 def _overview(df: pd.DataFrame, cells: list, ref: dict) -> list[str]:
     """Pooled AUROC of every detector in every cell, the paper's value in brackets."""
-    detectors = list(dict.fromkeys(df[df.metric != "not_run"].detector))
+    detectors = list(dict.fromkeys(df[~df.metric.isin(["not_run", "error"])].detector))
     header = ["detector"] + [f"{t} / {m}" for t, m in cells]
     rows = []
     for d in detectors:

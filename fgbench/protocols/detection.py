@@ -152,7 +152,7 @@ def fit_and_calibrate(detector: str, seed: int, sets: RolloutSets, profile: Prof
         start = time.perf_counter()
         det.fit(train)
         fit_seconds = time.perf_counter() - start
-        calib_max = M.trajectory_scores([det.score(r) for r in calib])
+        calib_max = M.trajectory_scores([checked_scores(detector, "score", r, det.score(r)) for r in calib])
     tau = M.conformal_threshold(calib_max, profile.alpha)
     return Calibrated(det, tau, calib_max, fit_seconds, len(train))
 
@@ -196,13 +196,79 @@ def load_detector_payload(path: str | Path) -> dict:
         return pickle.load(f)
 
 
+class DetectorOutputError(FgbenchError):
+    """A detector returned scores the protocol cannot use; the message names the detector, the
+    rollout, the step and the fix."""
+
+
+STREAM_RTOL = 1e-5  # streamed and batch scores of one rollout: the same floats, up to summation order
+
+
+def checked_scores(detector: str, method: str, rollout: Rollout, scores) -> np.ndarray:
+    """`scores`, the output of `<detector>.<method>` for `rollout`, as a float array, after
+    checking that it holds one finite score per step."""
+    where = f"the {len(rollout)}-step rollout seed {rollout.meta.get('seed', '?')} ({rollout.meta.get('condition', '?')})"
+    try:
+        values = np.asarray(scores, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DetectorOutputError(f"{detector}.{method} returned {type(scores).__name__} for {where}, not numbers "
+                                  f"({exc}); return one float per step") from None
+    if values.shape != (len(rollout),):
+        raise DetectorOutputError(f"{detector}.{method} returned {values.shape[0] if values.ndim else 'a scalar'} "
+                                  f"score(s) of shape {values.shape} for {where}; return one score per step, shape "
+                                  f"({len(rollout)},)")
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        raise DetectorOutputError(f"{detector}.{method} returned {values[bad[0]]} at step {bad[0]} of {where} "
+                                  f"({bad.size} non-finite scores); scores must be finite numbers")
+    return values
+
+
+def check_streaming(detector: str, det: Detector, rollout: Rollout, batch: np.ndarray, steps: int) -> float:
+    """Stream the first `steps` steps of `rollout` through reset/step, check them against the
+    batch scores `det.score` gave, and return the milliseconds per streamed step."""
+    det.reset()
+    streamed = []
+    start = time.perf_counter()
+    for t in range(steps):
+        streamed.append(det.step(rollout.frame(t)))
+    ms = (time.perf_counter() - start) * 1000 / max(steps, 1)
+    streamed = np.asarray(streamed, dtype=np.float64)
+    differ = np.flatnonzero(~np.isclose(streamed, batch[:steps], rtol=STREAM_RTOL, atol=STREAM_RTOL))
+    if differ.size:
+        t = differ[0]
+        raise DetectorOutputError(
+            f"{detector}: step() gave {streamed[t]!r} at step {t} of rollout seed {rollout.meta.get('seed', '?')} "
+            f"({rollout.meta.get('condition', '?')}), score() gave {batch[t]!r}; score(rollout) must equal streaming "
+            "it through reset() and step()")
+    return ms
+
+
+def _base_row(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> dict:
+    config = profile.detector_config.get(detector, {})
+    return {"task": task, "modality": modality, "profile": profile.name, "detector": detector, "seed": seed,
+            "detector_config": json.dumps(config, sort_keys=True), "rollout_files": json.dumps(sets.files)}
+
+
+def error_rows(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
+               exc: BaseException) -> list[dict]:
+    """The row that stands for an evaluation that raised: metric `error`, the message as reason."""
+    message = " ".join(str(exc).split()) or type(exc).__name__
+    if not isinstance(exc, FgbenchError):
+        message = f"{type(exc).__name__}: {message}"
+    return [{**_base_row(detector, seed, sets, profile, task, modality), "pool": "all", "metric": ERROR_METRIC,
+             "value": float("nan"), "reason": message[:500]}]
+
+
+ERROR_METRIC = "error"
+
+
 def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
              force: bool = False) -> list[dict]:
     """Fit one detector with one seed, score calib and test, and return tidy result rows."""
     cls = get_detector(detector)
     config = profile.detector_config.get(detector, {})
-    base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector, "seed": seed,
-            "detector_config": json.dumps(config, sort_keys=True), "rollout_files": json.dumps(sets.files)}
+    base = _base_row(detector, seed, sets, profile, task, modality)
     reason = cls.unavailable_reason(**config)
     if reason is not None:
         return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"), "reason": reason}]
@@ -212,15 +278,11 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     fitted = calibrated_detector(detector, seed, sets, profile, task, modality, force=force)
     det, tau, fit_seconds = fitted.detector, fitted.threshold, fitted.fit_seconds
     calib = [r for r in sets.calib if r.success]
-    test_scores = [det.score(r) for r in sets.test]
-    # per-step latency of streaming, as a monitor in the control loop would run it
+    test_scores = [checked_scores(detector, "score", r, det.score(r)) for r in sets.test]
+    # per-step latency of streaming, as a monitor in the control loop would run it, on a rollout
+    # whose streamed scores must equal its batch ones
     probe = sets.test[0]
-    det.reset()
-    t0 = time.perf_counter()
-    n_probe = min(LATENCY_STEPS, len(probe))
-    for t in range(n_probe):
-        det.step(probe.frame(t))
-    latency_ms = (time.perf_counter() - t0) * 1000 / n_probe
+    latency_ms = check_streaming(detector, det, probe, test_scores[0], min(LATENCY_STEPS, len(probe)))
     # common-prefix cut-offs: quantiles of the calibration successes' first-success times
     first = [r.first_success_step for r in calib if r.first_success_step is not None]
     cutoffs = {f"prefix_auroc_q{int(q * 100)}": int(np.quantile(first, q)) + 1 for q in PREFIX_QUANTILES} if first else {}
@@ -319,9 +381,10 @@ def cached_evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profil
 _WORKER_SETS: dict = {}  # a worker's rollout sets: {"files": RolloutSets.files, "sets": RolloutSets}
 
 
-def _evaluate_job(job: tuple) -> None:
+def _evaluate_job(job: tuple) -> list[dict] | None:
     """One (detector, seed) in a worker process: load the (cached) rollout sets, fit, score, and
-    leave the rows at their cache path."""
+    leave the rows at their cache path. A detector that raises gets its `error` row back instead
+    (not cached: a rerun tries it again), so one broken detector stops none of the others."""
     task, modality, detector, seed, profile, files, force = job
     if _WORKER_SETS.get("files") != files:  # one cell's rollouts at a time
         _WORKER_SETS.clear()
@@ -330,8 +393,13 @@ def _evaluate_job(job: tuple) -> None:
             raise FgbenchError(f"{task}/{modality}: a worker found other rollout files than the driver; "
                                "is FGBENCH_CACHE the same for both?")
         _WORKER_SETS.update(files=files, sets=sets)
-    with one_torch_thread():  # also the test scores: the same floats in a worker and in this process
-        cached_evaluate(detector, seed, _WORKER_SETS["sets"], profile, task, modality, force=force, log=lambda _: None)
+    sets = _WORKER_SETS["sets"]
+    try:
+        with one_torch_thread():  # also the test scores: the same floats in a worker and in this process
+            cached_evaluate(detector, seed, sets, profile, task, modality, force=force, log=lambda _: None)
+    except Exception as exc:  # noqa: BLE001 - whatever a detector's own code raises is reported, not fatal
+        return error_rows(detector, seed, sets, profile, task, modality, exc)
+    return None
 
 
 def evaluate_grid(task: str, modality: str, sets: RolloutSets, jobs: list[tuple[str, int, Profile]],
@@ -339,17 +407,23 @@ def evaluate_grid(task: str, modality: str, sets: RolloutSets, jobs: list[tuple[
     """`cached_evaluate` for each (detector, seed, profile) of `jobs`, the uncached ones in
     parallel worker processes, one thread each like the rollouts: a fit is small-batch work that
     one thread does nearly as fast as two, so two fits at once take about half the time of two in
-    turn. Returns each job's rows, in order."""
+    turn. Returns each job's rows, in order: a job whose detector raised has its `error` row."""
     todo = [(task, modality, d, s, p, sets.files, force) for d, s, p in jobs
             if force or cache.check(evaluation_path(d, s, sets, p, task, modality)) is not None]
+    failed: dict[tuple, list[dict]] = {}
     if todo:
         log(f"{task}/{modality}: fitting {len(todo)} detector x seed pairs")
         _WORKER_SETS.update(files=sets.files, sets=sets)  # jobs run in this process (workers=1) use these
         try:
-            run_parallel(_evaluate_job, todo, workers=workers, description=f"detectors {task}/{modality}")
+            outcomes = run_parallel(_evaluate_job, todo, workers=workers, description=f"detectors {task}/{modality}")
         finally:
             _WORKER_SETS.clear()
-    return [json.loads(evaluation_path(d, s, sets, p, task, modality).read_text()) for d, s, p in jobs]
+        for job, rows in zip(todo, outcomes):
+            if rows is not None:
+                failed[(job[2], job[3], id(job[4]))] = rows
+                log(f"error: {task}/{modality} {job[2]} seed {job[3]}: {rows[0]['reason']}")
+    return [failed.get((d, s, id(p))) or json.loads(evaluation_path(d, s, sets, p, task, modality).read_text())
+            for d, s, p in jobs]
 
 
 def run_detection(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
@@ -367,6 +441,16 @@ def run_detection(task: str, modality: str, detectors: list[str], profile: Profi
     for rows in evaluate_grid(task, modality, sets, jobs, workers=workers, log=log, force=force):
         upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
     return out
+
+
+def errors(path: Path, task: str, modality: str, detectors: list[str]) -> list[tuple[str, int, str]]:
+    """(detector, seed, message) of each evaluation of `detectors` in the cell whose row in the
+    table at `path` is an `error`."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    df = df[(df.task == task) & (df.modality == modality) & df.detector.isin(detectors) & (df.metric == ERROR_METRIC)]
+    return [(r.detector, int(r.seed), str(r.reason)) for r in df.itertuples()]
 
 
 def summary(path: Path, task: str, modality: str, pool: str = "pooled"):

@@ -1,0 +1,120 @@
+"""A method author's broken detector: clear errors where fgbench receives its outputs, and a run
+that goes on with the other detectors, writes an `error` row and exits non-zero."""
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from fgbench.detector import DETECTORS, Detector
+from fgbench.profile import PROFILES
+from fgbench.protocols import detection
+from fgbench.protocols.detection import DetectorOutputError, evaluate, evaluate_grid
+
+
+class _Mean(Detector):
+    """A working detector: the mean feature value of the step."""
+
+    def fit(self, train):
+        pass
+
+    def reset(self):
+        pass
+
+    def step(self, frame):
+        return float(np.mean(frame.features))
+
+
+class FitRaises(_Mean):
+    def fit(self, train):
+        raise RuntimeError("my fit is broken")
+
+
+class NaNScores(_Mean):
+    def step(self, frame):
+        return float("nan")
+
+
+class ShortScores(_Mean):
+    def score(self, rollout):
+        return np.zeros(3)
+
+
+class StreamDiffers(_Mean):
+    def score(self, rollout):  # batch scores that streaming would not give
+        return super().score(rollout) + 1.0
+
+
+BROKEN = {"fit_raises": FitRaises, "nan_scores": NaNScores, "short_scores": ShortScores,
+          "stream_differs": StreamDiffers}
+
+
+@pytest.fixture
+def registered(monkeypatch):
+    DETECTORS.names()  # the built-in ones first
+    for name, cls in {**BROKEN, "mean_ok": _Mean}.items():
+        monkeypatch.setitem(DETECTORS._items, name, cls)
+    return PROFILES.get("smoke")
+
+
+@pytest.mark.parametrize("name, message", [
+    ("nan_scores", r"nan_scores.score returned nan at step 0 of the 30-step rollout seed \? \(in_domain\) "
+                   r"\(30 non-finite scores\); scores must be finite numbers"),
+    ("short_scores", r"short_scores.score returned 3 score\(s\) of shape \(3,\) for the 30-step rollout .*; return "
+                     r"one score per step, shape \(30,\)"),
+    ("stream_differs", r"stream_differs: step\(\) gave .* at step 0 of rollout .*, score\(\) gave .*; score\(rollout\) "
+                       r"must equal streaming it through reset\(\) and step\(\)"),
+])
+def test_bad_scores_get_an_error_naming_the_detector_rollout_and_step(registered, synthetic_sets, name, message):
+    with pytest.raises(DetectorOutputError, match=message):
+        evaluate(name, 0, synthetic_sets, registered, "lift", "low_dim")
+
+
+def test_a_broken_detector_gets_an_error_row_and_the_others_are_scored(registered, synthetic_sets):
+    jobs = [(d, 0, registered) for d in ["mean_ok", *BROKEN, "mahalanobis"]]
+    logged = []
+    results = evaluate_grid("lift", "low_dim", synthetic_sets, jobs, workers=1, log=logged.append)
+    by_detector = {rows[0]["detector"]: rows for rows in results}
+    for name in BROKEN:
+        (row,) = by_detector[name]
+        assert row["metric"] == "error" and row["pool"] == "all" and np.isnan(row["value"])
+    assert by_detector["fit_raises"][0]["reason"] == "RuntimeError: my fit is broken"
+    assert any(line.startswith("error: lift/low_dim fit_raises seed 0") for line in logged)
+    for name in ("mean_ok", "mahalanobis"):
+        assert any(r["metric"] == "auroc" for r in by_detector[name])
+    # errors are not cached: a rerun tries them again; the scored ones come from the cache
+    assert not detection.evaluation_path("fit_raises", 0, synthetic_sets, registered, "lift", "low_dim").exists()
+    assert detection.evaluation_path("mean_ok", 0, synthetic_sets, registered, "lift", "low_dim").exists()
+
+
+def test_run_goes_on_after_an_error_and_exits_1(registered, monkeypatch, tmp_path):
+    from fgbench import cli
+
+    def fake_detection(task, modality, detectors, profile, **kwargs):  # one cell: one scored, one error
+        out = tmp_path / "detection.csv"
+        pd.DataFrame([
+            {"task": task, "modality": modality, "detector": "knn", "seed": 0, "pool": "pooled", "metric": "auroc",
+             "value": 0.9, "reason": ""},
+            {"task": task, "modality": modality, "detector": "fit_raises", "seed": 0, "pool": "all",
+             "metric": "error", "value": float("nan"), "reason": "RuntimeError: my fit is broken"},
+        ]).to_csv(out, index=False)
+        return out
+
+    monkeypatch.setattr(detection, "run_detection", fake_detection)
+    result = CliRunner().invoke(cli.app, ["run", "--task", "lift", "--profile", "smoke", "-d", "knn",
+                                          "-d", "fit_raises"])
+    assert result.exit_code == 1, result.output
+    assert "error lift/low_dim fit_raises seed 0: RuntimeError: my fit is broken" in result.output
+    assert "1 detector evaluation(s) failed" in result.output and "knn" in result.output
+
+
+def test_the_leaderboard_lists_an_error_as_not_scored():
+    from fgbench.leaderboard import _Cell
+
+    cell = _Cell(pd.DataFrame([
+        {"detector": "knn", "seed": 0, "pool": "pooled", "metric": "auroc", "value": 0.9, "reason": ""},
+        {"detector": "fit_raises", "seed": 0, "pool": "all", "metric": "error", "value": float("nan"),
+         "reason": "RuntimeError: my fit is broken"},
+    ]))
+    assert cell.keys() == ["knn"]
+    assert cell.not_run() == {"fit_raises": "error: RuntimeError: my fit is broken"}
