@@ -202,6 +202,7 @@ class DetectorOutputError(FgbenchError):
 
 
 STREAM_RTOL = 1e-5  # streamed and batch scores of one rollout: the same floats, up to summation order
+ERROR_METRIC = "error"  # the metric of the one row that stands for an evaluation that raised
 
 
 def checked_scores(detector: str, method: str, rollout: Rollout, scores) -> np.ndarray:
@@ -258,9 +259,6 @@ def error_rows(detector: str, seed: int, sets: RolloutSets, profile: Profile, ta
         message = f"{type(exc).__name__}: {message}"
     return [{**_base_row(detector, seed, sets, profile, task, modality), "pool": "all", "metric": ERROR_METRIC,
              "value": float("nan"), "reason": message[:500]}]
-
-
-ERROR_METRIC = "error"
 
 
 def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
