@@ -336,9 +336,7 @@ def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> 
         with stage(f"detection {t}/{mod}"):
             path = _guard(run_detection, t, mod, detectors, prof, seeds=seed_list, workers=workers, force=force,
                           log=log)
-        table = summary(path, t, mod)
-        console.print(f"[bold]{t} / {mod}[/] (pooled test set; mean, std over seeds)  -> {path}")
-        console.print(table.round(3).to_string(), highlight=False)
+        console.print(_summary_table(summary(path, t, mod, detectors), f"{t} / {mod}: pooled test set  -> {path}"))
         failed += [(t, mod, *e) for e in errors(path, t, mod, detectors)]
     if all_:  # the rest of the profile's grid, then the leaderboard
         from fgbench import leaderboard as lb
@@ -371,6 +369,23 @@ def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> 
         err_console.print(f"{len(failed)} detector evaluation(s) failed; their rows say `error`. Fix them and run "
                           "again: only those are recomputed.", highlight=False)
         raise typer.Exit(1)
+
+
+def _summary_table(rows: list[dict], title: str) -> Table:
+    """The detection summary as a table: AUROC and AUPRC mean ± std over seeds, or why not scored."""
+    def value(mean_std) -> str:
+        mean, std = mean_std
+        if mean != mean:  # NaN: no score
+            return ""
+        return f"{mean:.3f}" + (f" ± {std:.3f}" if std == std else "")
+
+    table = Table(title=title, title_justify="left")
+    for col in ("detector", "AUROC", "AUPRC", "seeds", "status"):
+        table.add_column(col, overflow="fold")
+    for r in rows:
+        status = r["status"] if len(r["status"]) <= 90 else r["status"][:87] + "..."
+        table.add_row(r["detector"], value(r["auroc"]), value(r["auprc"]), str(r["seeds"]), escape(status))
+    return table
 
 
 @app.command("restart")

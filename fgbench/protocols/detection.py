@@ -451,11 +451,25 @@ def errors(path: Path, task: str, modality: str, detectors: list[str]) -> list[t
     return [(r.detector, int(r.seed), str(r.reason)) for r in df.itertuples()]
 
 
-def summary(path: Path, task: str, modality: str, pool: str = "pooled"):
-    """mean ± std over seeds of AUROC and AUPRC per detector, for the CLI's closing table."""
+def summary(path: Path, task: str, modality: str, detectors: list[str], pool: str = "pooled") -> list[dict]:
+    """One row per detector for the CLI's closing table: AUROC and AUPRC mean and std over seeds
+    (`pool`), how many seeds, and for a detector without scores why (`not run: ...`, `error: ...`)."""
     import pandas as pd
 
     df = pd.read_csv(path)
-    df = df[(df.task == task) & (df.modality == modality) & (df.pool == pool) & df.metric.isin(["auroc", "auprc"])]
-    return df.groupby(["detector", "metric"])["value"].agg(["mean", "std", "count"]).unstack("metric")
+    df = df[(df.task == task) & (df.modality == modality) & df.detector.isin(detectors)]
+    out = []
+    for d in detectors:
+        mine = df[df.detector == d]
+        row = {"detector": d, "seeds": 0, "status": ""}
+        for metric in ("auroc", "auprc"):
+            values = mine[(mine.pool == pool) & (mine.metric == metric)].value
+            row[metric] = (float(values.mean()), float(values.std()) if len(values) > 1 else float("nan"))
+            row["seeds"] = max(row["seeds"], len(values))
+        for metric in (ERROR_METRIC, "not_run"):
+            why = mine[mine.metric == metric].reason
+            if len(why):
+                row["status"] = f"{metric.replace('_', ' ')}: {why.iloc[0]}"
+        out.append(row)
+    return out
 
