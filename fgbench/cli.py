@@ -94,18 +94,31 @@ def list_tasks() -> None:
 
 
 @list_app.command("detectors")
-def list_detectors() -> None:
+def list_detectors(
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Also say in full why a detector cannot run "
+                                                               "(the paths it looked at and how to fetch weights)."),
+) -> None:
     """Registered detectors, what they consume, and whether they can run here."""
     from fgbench.detector import DETECTORS
 
     table = Table(title="detectors")
     for col in ("detector", "consumes", "kind", "status"):
         table.add_column(col)
+    reasons = {}
     for name, cls in _guard(DETECTORS.items):
         kind = "sanity" if cls.is_sanity else ("oracle" if cls.needs_failures else "method")
-        reason = cls.unavailable_reason()
-        table.add_row(name, cls.consumes, kind, "ready" if reason is None else f"not run: {reason}")
+        reasons[name] = reason = cls.unavailable_reason()
+        status = "ready" if reason is None else \
+            "not run: pretrained weights missing" if cls.needs_pretrained_weights else "not run"
+        table.add_row(name, cls.consumes, kind, status)
     console.print(table)
+    missing = {name: why for name, why in reasons.items() if why is not None}
+    if missing and verbose:
+        for name, why in missing.items():
+            console.print(f"[bold]{name}[/]: {escape(why)}", highlight=False)
+    elif missing:
+        console.print(f"{len(missing)} cannot run here: `fgbench list detectors --verbose` says why and how to "
+                      "fix it", highlight=False)
 
 
 @list_app.command("profiles")

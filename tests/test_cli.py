@@ -28,6 +28,12 @@ def test_list_tasks_shows_five_tasks_and_their_variants():
 def test_list_detectors_and_profiles():
     result = runner.invoke(app, ["list", "detectors"], env={"COLUMNS": "200"})
     assert result.exit_code == 0 and "episode_length" in result.output and "sanity" in result.output
+    # one short line per detector (no weights here): the full reasons only with --verbose
+    clip_row = next(line for line in result.output.splitlines() if "anomalyclip" in line)
+    assert "not run: pretrained weights missing" in clip_row and "--verbose" in result.output
+    assert len(result.output.splitlines()) < 40
+    verbose = runner.invoke(app, ["list", "detectors", "--verbose"], env={"COLUMNS": "200"})
+    assert verbose.exit_code == 0 and "anomalyclip:" in verbose.output and "weights" in verbose.output
     result = runner.invoke(app, ["list", "profiles"], env={"COLUMNS": "200"})
     assert result.exit_code == 0 and all(p in result.output for p in ("smoke", "default", "paper"))
 
