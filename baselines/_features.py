@@ -13,7 +13,7 @@ std floored at 1e-6 so constant dimensions stay finite), as baselines/distance.p
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Sequence
 
 import numpy as np
@@ -47,6 +47,14 @@ def split_holdout(n: int, fraction: float, rng: np.random.Generator) -> tuple[np
     order = rng.permutation(n)
     k = min(n - 1, max(1, int(round(fraction * n))))
     return np.sort(order[k:]), np.sort(order[:k])
+
+
+class ChoosesInput:
+    """Mixin of the detectors with an `input` option: what they consume is that option."""
+
+    @classmethod
+    def traits(cls, **config):
+        return replace(super().traits(**config), consumes=config.get("input", "features"))
 
 
 class InputStandardiser:
@@ -132,7 +140,7 @@ class InputStandardiser:
             raise FgbenchError(f"{self.name} is not fitted: call fit() before scoring")
 
 
-class SingleFrameDetector(Detector):
+class SingleFrameDetector(ChoosesInput, Detector):
     """A detector that scores every step on its own (Deep SVDD, SimpleNet): subclasses set
     `self.inputs` (an InputStandardiser) and `self.cfg` in `fit`, and define `_fitted()` and
     `_score(x)` for a batch of standardised inputs; streaming and batch scoring then agree."""

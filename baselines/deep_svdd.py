@@ -118,14 +118,13 @@ def _batches(n: int, size: int, rng: np.random.Generator):
 
 @register_detector("deep_svdd")
 class DeepSVDD(SingleFrameDetector):
-    consumes = "features"
+    consumes = "features"  # the default input; `input` chooses (traits)
 
     def __init__(self, seed: int = 0, **config):
-        super().__init__(seed=seed)
+        super().__init__(seed=seed, **config)
         config = {k: tuple(v) if k == "hidden" else v for k, v in config.items()}
         self.cfg = replace(DeepSVDDConfig(), **config)
         self.cfg.validate()
-        self.consumes = self.cfg.input
         self.inputs = InputStandardiser("deep_svdd", self.cfg.input)
         self.net: DeepSVDDNet | None = None
         self.history: list[dict] = []

@@ -29,6 +29,8 @@ class _FeatureDetector(Detector):
         self._fit((x - self.mean) / self.std)
 
     def _standardise(self, f: np.ndarray) -> np.ndarray:
+        if not hasattr(self, "mean"):
+            raise FgbenchError(f"{self.name} is not fitted: call fit() before scoring")
         if f.shape[-1] != len(self.mean):
             raise FgbenchError(f"{self.name} was trained on {len(self.mean)}-d features, got {f.shape[-1]}-d")
         return (np.asarray(f, dtype=np.float64) - self.mean) / self.std

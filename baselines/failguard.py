@@ -240,12 +240,17 @@ class FailGuard(Detector):
     consumes = "features"
 
     def __init__(self, seed: int = 0, **config):
-        super().__init__(seed=seed)
+        super().__init__(seed=seed, **config)
         self.cfg = replace(FailGuardConfig(), **config)
         self.cfg.validate()
-        self.needs_failures = self.cfg.train_on in ("all_trajectories", "mixed")
         self.net: FailGuardNet | None = None
         self.history: list[dict] = []
+
+    @classmethod
+    def traits(cls, **config):
+        # the oracle ablations train on real failures too
+        oracle = config.get("train_on", FailGuardConfig.train_on) in ("all_trajectories", "mixed")
+        return replace(super().traits(**config), needs_failures=oracle)
 
     # -- training -------------------------------------------------------------------------------
     def _standardise_fit(self, successes: Sequence[Rollout]) -> None:
@@ -271,7 +276,7 @@ class FailGuard(Detector):
         rng = np.random.default_rng(self.seed)
         gen = torch.Generator().manual_seed(self.seed)
         self._standardise_fit(successes)
-        self.k_hidden = train[0].features.shape[1] - int(train[0].meta.get("action_dim", 0) or 0)
+        self.k_hidden = train[0].features.shape[1] - train[0].action_dim
 
         positives = list(successes) + (failures if cfg.train_on == "all_trajectories" else [])
         order = rng.permutation(len(positives))

@@ -49,7 +49,7 @@ from sklearn.covariance import LedoitWolf
 from torch import nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
-from fgbench.baselines._features import InputStandardiser, split_holdout, training_successes
+from fgbench.baselines._features import ChoosesInput, InputStandardiser, split_holdout, training_successes
 from fgbench.data import Frame, Rollout
 from fgbench.detector import Detector, register_detector
 from fgbench.errors import FgbenchError
@@ -141,14 +141,13 @@ def _windows(x: torch.Tensor, ends: np.ndarray, L: int, traj: np.ndarray | None 
 
 
 @register_detector("lstm_ed")
-class LSTMED(Detector):
-    consumes = "features"
+class LSTMED(ChoosesInput, Detector):
+    consumes = "features"  # the default input; `input` chooses (traits)
 
     def __init__(self, seed: int = 0, **config):
-        super().__init__(seed=seed)
+        super().__init__(seed=seed, **config)
         self.cfg = replace(LSTMEDConfig(), **config)
         self.cfg.validate()
-        self.consumes = self.cfg.input
         self.inputs = InputStandardiser("lstm_ed", self.cfg.input)
         self.net: LSTMEncoderDecoder | None = None
         self.history: list[dict] = []

@@ -106,13 +106,12 @@ class SimpleNetModel(nn.Module):
 
 @register_detector("simplenet")
 class SimpleNet(SingleFrameDetector):
-    consumes = "features"
+    consumes = "features"  # the default input; `input` chooses (traits)
 
     def __init__(self, seed: int = 0, **config):
-        super().__init__(seed=seed)
+        super().__init__(seed=seed, **config)
         self.cfg = replace(SimpleNetConfig(), **config)
         self.cfg.validate()
-        self.consumes = self.cfg.input
         self.inputs = InputStandardiser("simplenet", self.cfg.input)
         self.model: SimpleNetModel | None = None
         self.history: list[dict] = []

@@ -56,7 +56,7 @@ def _cases() -> dict[str, tuple[str, dict, str]]:
         if name == "failguard":
             continue
         cls = DETECTORS.get(name)
-        if cls.consumes == "images" and name in TINY_IMAGE:
+        if cls.traits().consumes == "images" and name in TINY_IMAGE:
             cases[f"{name}-tiny"] = (name, TINY_IMAGE[name], IMAGE_NOTE)
             cases[name] = (name, _default_config(name), "real model (needs weights)")
         else:
@@ -73,7 +73,7 @@ def _rollout(rng, steps: int) -> Rollout:
         success=True,
         obs={k: rng.normal(size=(steps, d)) for k, d in LOW_DIM.items()},
         frames=rng.integers(0, 256, size=(steps, 84, 84, 3), dtype=np.uint8),
-        meta={"action_dim": 7, "condition": "in_domain"},
+        action_dim=7, condition="in_domain",
     )
 
 
@@ -89,13 +89,13 @@ def _fitted(name: str, config: dict):
         return det, _rollout(rng, 64)
     config = {**config, **FAST_FIT.get(name, {})}
     det = cls(seed=0, **config)
-    if cls.consumes == "images":  # the tiny vision models need no training data
+    if cls.traits().consumes == "images":  # the tiny vision models need no training data
         det.fit([])
         return det, _rollout(rng, 16)
     feats = rng.normal(size=(TRAIN_ROLLOUTS * TRAIN_STEPS, FEATURE_DIM)).astype(np.float32)
     obs = {k: rng.normal(size=(TRAIN_ROLLOUTS * TRAIN_STEPS, d)) for k, d in LOW_DIM.items()}
     train = [Rollout(features=f, success=True, obs={k: v[i * TRAIN_STEPS:(i + 1) * TRAIN_STEPS] for k, v in obs.items()},
-                     meta={"action_dim": 7, "condition": "in_domain"})
+                     action_dim=7, condition="in_domain")
              for i, f in enumerate(np.split(feats, TRAIN_ROLLOUTS))]
     det.fit(train)
     return det, _rollout(rng, 64)
@@ -136,6 +136,6 @@ def test_step_latency(benchmark, label):
     info = dict(id=f"latency/{label}", group="latency", kind="time", unit="ms", baseline="latency/policy.act",
                 figure=f"{name}.step(), {variant}" + (f", window {window}" if window and "window" not in variant else ""),
                 notes=[IMAGE_NOTE] if label.endswith("-tiny") else [])
-    if name == "failguard" and window == 32 or (cls.consumes != "images" and not cls.is_sanity and name != "failguard"):
+    if name == "failguard" and window == 32 or (cls.traits().consumes != "images" and not cls.traits().is_sanity and name != "failguard"):
         info["target"] = TARGET_1MS if name == "failguard" else {**TARGET_1MS, "text": "< 1 ms"}
     set_figure(benchmark, **info)

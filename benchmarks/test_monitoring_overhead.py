@@ -56,7 +56,7 @@ def _monitor(spec, feature_dim: int):
     name, profile = spec
     config = dict(PROFILES.get("default").detector_config.get(name, {})) if profile == "default" else {}
     rng = np.random.default_rng(0)
-    train = [Rollout(features=rng.normal(size=(200, feature_dim)), success=True, meta={"action_dim": 7})
+    train = [Rollout(features=rng.normal(size=(200, feature_dim)), success=True, action_dim=7)
              for _ in range(10)]
     det = get_detector(name)(seed=0, **config)
     if name == "failguard":

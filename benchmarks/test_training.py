@@ -106,7 +106,7 @@ def test_fit(benchmark, label, smoke_profile, train_rollouts):
         reason = cls.unavailable_reason(**config)
         if reason is not None:
             pytest.skip(f"not run: weights absent ({reason.split(';')[0].removeprefix('weights missing: ')})")
-    train = [] if cls.consumes == "images" else train_rollouts
+    train = [] if cls.traits().consumes == "images" else train_rollouts
     dets = []
 
     def fit():
@@ -115,13 +115,13 @@ def test_fit(benchmark, label, smoke_profile, train_rollouts):
         dets.append(det)
 
     with measure_memory(benchmark.extra_info):
-        benchmark.pedantic(fit, rounds=1 if cls.consumes == "images" or name == "failguard" else size(2, 1),
+        benchmark.pedantic(fit, rounds=1 if cls.traits().consumes == "images" or name == "failguard" else size(2, 1),
                            iterations=1)
     steps = sum(len(r) for r in train)
     notes = ["tiny random test model (tests/test_vision_baselines.py), not the real model's cost"] \
         if label.endswith("-tiny") else []
     figures = []
-    if cls.consumes != "images":
+    if cls.traits().consumes != "images":
         det = dets[-1]
         times = []
         for _ in range(3):

@@ -106,11 +106,12 @@ def list_detectors(
         table.add_column(col)
     reasons = {}
     for name, cls in _guard(DETECTORS.items):
-        kind = "sanity" if cls.is_sanity else ("oracle" if cls.needs_failures else "method")
+        traits = cls.traits()  # with the class's default config
+        kind = "sanity" if traits.is_sanity else ("oracle" if traits.needs_failures else "method")
         reasons[name] = reason = cls.unavailable_reason()
         status = "ready" if reason is None else \
-            "not run: pretrained weights missing" if cls.needs_pretrained_weights else "not run"
-        table.add_row(name, cls.consumes, kind, status)
+            "not run: pretrained weights missing" if traits.needs_pretrained_weights else "not run"
+        table.add_row(name, traits.consumes, kind, status)
     console.print(table)
     missing = {name: why for name, why in reasons.items() if why is not None}
     if missing and verbose:

@@ -1,8 +1,10 @@
 """In-memory rollouts: what every detector and protocol consumes.
 
 A `Rollout` is one episode: per-step policy features f_t = [h_t, a_t], the raw observations the
-policy saw, the detector camera's frames, and its outcome. Rollout files (robomimic-layout HDF5)
-load into these.
+policy saw, the detector camera's frames, its outcome, and the typed facts a detector or protocol
+may read (`action_dim`, `condition`, `disturbance_start`, `seed`). Everything else the rollout file
+recorded about the episode is in `meta`, which is provenance, not part of the detector contract.
+Rollout files (robomimic-layout HDF5) load into these.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+IN_DOMAIN = "in_domain"  # the condition of a rollout under the task's own variant, undisturbed
 
 
 @dataclass(frozen=True)
@@ -29,12 +33,24 @@ class Rollout:
     obs: dict[str, np.ndarray] = field(default_factory=dict)  # key -> (T, ...)
     frames: np.ndarray | None = None  # (T, H, W, 3) uint8
     first_success_step: int | None = None  # step index of first success, if any
-    meta: dict = field(default_factory=dict)  # task, variant, condition, seed, ...
+    action_dim: int = 0  # A: the last A feature columns are the action, the first K the hidden state h
+    condition: str = IN_DOMAIN  # the test condition it was collected under: "<variant>[+<disturbance>]"
+    disturbance_start: int | None = None  # step at which an injected disturbance began, if any
+    seed: int | None = None  # the episode's environment seed
+    meta: dict = field(default_factory=dict)  # the rest of what the rollout file recorded (task, variant, ...)
+
+    TYPED = ("action_dim", "condition", "disturbance_start", "seed")  # not allowed in meta: one place each
 
     def __post_init__(self) -> None:
         self.features = np.asarray(self.features, dtype=np.float32)
         if self.features.ndim != 2:
             raise ValueError(f"features must be (T, D), got shape {self.features.shape}")
+        if not 0 <= self.action_dim <= self.features.shape[1]:
+            raise ValueError(f"action_dim {self.action_dim} does not fit {self.features.shape[1]}-d features")
+        typed_in_meta = sorted(set(self.meta) & set(self.TYPED))
+        if typed_in_meta:
+            raise ValueError(f"{typed_in_meta} are Rollout fields, not meta keys: pass "
+                             + ", ".join(f"{k}=..." for k in typed_in_meta))
         for key, value in self.obs.items():
             if len(value) != len(self):
                 raise ValueError(f"obs[{key!r}] has {len(value)} steps, features have {len(self)}")
@@ -47,6 +63,11 @@ class Rollout:
     @property
     def failed(self) -> bool:
         return not self.success
+
+    @property
+    def hidden_dim(self) -> int:
+        """K, the width of the policy's hidden state h in features = [h, a]."""
+        return int(self.features.shape[1]) - self.action_dim
 
     def frame(self, t: int) -> Frame:
         return Frame(

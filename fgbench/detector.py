@@ -11,6 +11,20 @@ registers on import::
 
     [project.entry-points."fgbench.detectors"]
     my_detector = "my_package.detector:MyDetector"
+
+The contract, beyond the four methods:
+  * What it needs from the protocol is declared on the class (`consumes`, `needs_failures`,
+    `needs_pretrained_weights`, `is_sanity`) and read only through `traits(**config)`; a detector
+    whose needs depend on its config (an `input` option, say) overrides `traits`, never sets these
+    on an instance.
+  * `__init__(seed, **config)` gets the profile's `[detector_config.<name>]` table; pass `**config`
+    on to `super().__init__` so `self.config` holds it. Everything random derives from `seed`.
+  * A fitted detector is pickled: the fit is cached as a pickle and loaded by worker processes
+    (restart episodes, parallel evaluation). Keep lambdas, open files and generators out of its
+    attributes, or implement `__getstate__`.
+  * Used before `fit`, `step` and `score` raise an FgbenchError that says to call fit() first.
+  * A step's score depends only on the steps up to it. `fgbench.testing.check_detector` checks all
+    of this on synthetic rollouts.
 """
 
 from __future__ import annotations
@@ -18,6 +32,7 @@ from __future__ import annotations
 import abc
 import importlib
 import pkgutil
+from dataclasses import dataclass
 from typing import ClassVar, Literal, Sequence
 
 import numpy as np
@@ -26,6 +41,16 @@ from fgbench.data import Frame, Rollout
 from fgbench.registry import Registry
 
 Consumes = Literal["features", "low_dim", "images"]
+
+
+@dataclass(frozen=True)
+class Traits:
+    """What a configured detector needs from the protocol (see `Detector.traits`)."""
+
+    consumes: Consumes
+    needs_failures: bool
+    needs_pretrained_weights: bool
+    is_sanity: bool
 
 
 class Detector(abc.ABC):
@@ -43,6 +68,12 @@ class Detector(abc.ABC):
     def __init__(self, seed: int = 0, **config):
         self.seed = int(seed)
         self.config = config
+
+    @classmethod
+    def traits(cls, **config) -> Traits:
+        """The class's declared needs, for this config. The one way the protocols read them;
+        override when one depends on the config."""
+        return Traits(cls.consumes, cls.needs_failures, cls.needs_pretrained_weights, cls.is_sanity)
 
     @classmethod
     def unavailable_reason(cls, **config) -> str | None:

@@ -30,7 +30,7 @@ def _is_sanity(detector: str) -> bool:
     from fgbench.detector import DETECTORS
 
     try:
-        return bool(DETECTORS.get(detector).is_sanity)
+        return DETECTORS.get(detector).traits().is_sanity
     except Exception:  # a detector whose package is not installed here: results alone decide
         return False
 

@@ -164,7 +164,7 @@ def noise_negatives(train_successes: list, config: dict, which: int = 0,
     det._standardise_fit(train_successes)
     r = train_successes[which]
     f = det._standardise(r.features.astype(np.float64))
-    k_hidden = f.shape[1] - int(r.meta.get("action_dim", 0) or 0)
+    k_hidden = f.shape[1] - r.action_dim
     traj = _Trajectories([f], [0], det.cfg, k_hidden)
     T = len(f)
     x = traj.feats[0][None]  # the whole trajectory as one window: every step gets its own noise
@@ -485,9 +485,9 @@ def _failguard_figures(df: pd.DataFrame, task: str, modality: str, profile: str,
             pos, neg = noise_negatives(successes, config, which=0, seed=seed)
             fig7.file = f"noise_shell_{_slug(task, modality)}.png"
             stats = plot_noise_shell(pos, neg, out / fig7.file,
-                                     f"{cell}: training success seed {successes[0].meta.get('seed', '?')} and its "
+                                     f"{cell}: training success seed {successes[0].seed} and its "
                                      "FailGuard negatives")
-            fig7.caption = (f"The first training success of {cell} (rollout seed {successes[0].meta.get('seed', '?')}, "
+            fig7.caption = (f"The first training success of {cell} (rollout seed {successes[0].seed}, "
                             f"{len(pos)} steps, {pos.shape[1]}-d features [h, a] standardised as FailGuard does) and "
                             f"{neg.shape[1]} negatives per step drawn by FailGuard's own augmentation "
                             f"(`_Trajectories.augment`, noise `{config.get('noise', 'trajectory')}`: f⁻ = f⁺ + ε, "
@@ -527,8 +527,8 @@ def _failguard_figures(df: pd.DataFrame, task: str, modality: str, profile: str,
                         f"{cell}: FailGuard seed {seed}")
     fig5.caption = (f"FailGuard (seed {seed}, the fit the detection protocol cached) embeds the window ending at every "
                     f"step of two test rollouts of {cell}: the first in-domain success (rollout seed "
-                    f"{success.meta.get('seed', '?')}) and the first failure in test order (condition "
-                    f"`{failure.meta.get('condition', '?')}`, rollout seed {failure.meta.get('seed', '?')}), not "
+                    f"{success.seed}) and the first failure in test order (condition "
+                    f"`{failure.condition}`, rollout seed {failure.seed}), not "
                     "chosen by score. Left: t-SNE of the unit-normalised embeddings e (at most "
                     f"{MAX_TSNE_STEPS} evenly spaced windows per rollout), shade = step; right: the same rollouts' "
                     "scores σ(ŷ)" + (" and the threshold τ." if np.isfinite(float(payload["threshold"])) else

@@ -208,12 +208,17 @@ def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:
     out = []
     for ep in read_dataset(path, extra_keys=extra):
         first = int(ep.attrs.get("first_success_step", -1))
+        onset = int(ep.attrs.get("disturbance_start", -1))
         out.append(Rollout(
             features=ep.extra["features"],
             success=bool(ep.attrs["success"]),
             obs={k: v for k, v in ep.obs.items() if not k.endswith("_image")},
             frames=ep.extra.get("frames"),
             first_success_step=None if first < 0 else first,
-            meta={k: v for k, v in ep.attrs.items() if k not in ("num_samples",)},
+            action_dim=int(ep.attrs["action_dim"]),
+            condition=str(ep.attrs["condition"]),
+            disturbance_start=None if onset < 0 else onset,
+            seed=int(ep.attrs["seed"]),
+            meta={k: v for k, v in ep.attrs.items() if k not in ("num_samples", "first_success_step", *Rollout.TYPED)},
         ))
     return out

@@ -21,11 +21,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from fgbench.data import IN_DOMAIN
 from fgbench.errors import SpecError, UnknownNameError
 from fgbench.registry import Registry
 
 MODALITIES = ("low_dim", "image")
-IN_DOMAIN = "in_domain"
 OOD_ALL = "ood_all"
 
 

@@ -39,7 +39,7 @@ def synthetic_sets():
         f = np.cumsum(rng.normal(0, 0.1, (30, 6)), 0)
         if fail:
             f[15:] += 3.0
-        return Rollout(features=f, success=not fail, meta={"condition": "in_domain", "action_dim": 2})
+        return Rollout(features=f, success=not fail, condition="in_domain", action_dim=2)
 
     train = [rollout(i % 4 == 0) for i in range(12)]
     calib = [rollout(False) for _ in range(10)]

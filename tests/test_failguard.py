@@ -14,7 +14,7 @@ def _rollouts(n, length=40, dim=6, success=True, seed=0):
     rng = np.random.default_rng(seed)
     scale = np.linspace(0.2, 3.0, dim)  # dimensions of very different spread
     return [Rollout(features=np.cumsum(rng.normal(size=(length, dim)), 0) * scale, success=success,
-                    meta={"action_dim": 2}) for _ in range(n)]
+                    action_dim=2) for _ in range(n)]
 
 
 def test_negatives_use_each_trajectory_s_own_per_dimension_variance():
@@ -126,9 +126,12 @@ def test_wrong_feature_dimension_and_unfitted_use_fail_clearly(fitted):
 @pytest.mark.parametrize("name", sorted(ABLATIONS))
 def test_every_table4_ablation_trains_and_scores(name):
     train = _rollouts(5) + _rollouts(3, success=False, seed=5)
-    det = FailGuard(seed=1, **{**TINY, **ABLATIONS[name], "steps": 10})
-    assert det.needs_failures == (name in ("all_trajectories", "mixed_data_oracle"))
-    det.fit(train if det.needs_failures else [r for r in train if r.success])
+    config = {**TINY, **ABLATIONS[name], "steps": 10}
+    det = FailGuard(seed=1, **config)
+    oracle = FailGuard.traits(**config).needs_failures
+    assert oracle == (name in ("all_trajectories", "mixed_data_oracle"))
+    assert "needs_failures" not in vars(det)  # declared through traits(), not set per instance
+    det.fit(train if oracle else [r for r in train if r.success])
     s = det.score(_rollouts(1, length=12, seed=7)[0])
     assert s.shape == (12,) and np.all(np.isfinite(s))
 

@@ -33,7 +33,7 @@ def _normal(n, seed, length=LENGTH):
         x = z @ BASIS + np.cumsum(rng.normal(scale=0.03, size=(length, DIM)), 0)
         x += rng.normal(scale=0.02, size=(length, DIM))
         obs = {"robot_pos": x[:, :3].copy(), "object": x[:, 3:9].reshape(length, 2, 3).copy()}
-        out.append(Rollout(features=x, success=True, obs=obs, meta={"action_dim": 2}))
+        out.append(Rollout(features=x, success=True, obs=obs, action_dim=2))
     return out
 
 
@@ -50,7 +50,7 @@ def _anomalous(rollouts, seed):
         else:
             x[t0 : t0 + 10] += rng.normal(size=(10, DIM)) * sd
         obs = {"robot_pos": x[:, :3].copy(), "object": x[:, 3:9].reshape(len(x), 2, 3).copy()}
-        out.append(Rollout(features=x, success=False, obs=obs, meta=r.meta))
+        out.append(Rollout(features=x, success=False, obs=obs, action_dim=r.action_dim))
     return out
 
 
@@ -79,8 +79,10 @@ def _auroc(det):
 def test_registered_and_reads_policy_features_by_default():
     for name in NAMES:
         cls = get_detector(name)
-        assert cls.name == name and cls.consumes == "features" and not cls.needs_failures
-        assert cls().consumes == "features" and cls(input="low_dim").consumes == "low_dim"
+        assert cls.name == name and cls.traits() == cls.traits(input="features")
+        assert cls.traits().consumes == "features" and not cls.traits().needs_failures
+        assert cls.traits(input="low_dim").consumes == "low_dim"
+        assert "consumes" not in vars(cls(input="low_dim"))  # read through traits(), never per instance
 
 
 def test_held_out_successes_score_below_anomalies(fitted):
@@ -144,7 +146,7 @@ def test_same_seed_same_scores_other_seed_differs(name):
 @pytest.mark.parametrize("name", NAMES)
 def test_low_dim_input_reads_the_sorted_flattened_obs(name):
     det = _make(name, input="low_dim")
-    assert det.consumes == "low_dim"
+    assert type(det).traits(**det.config).consumes == "low_dim"  # the config reaches Detector.config
     det.fit(TRAIN)
     assert det.inputs.keys == ["object", "robot_pos"] and det.inputs.dim == 9
     r = TEST_BAD[0]

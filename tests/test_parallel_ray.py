@@ -153,7 +153,7 @@ def test_rollout_collection_is_identical_on_both_backends(ray_backend, tmp_path)
     on_ray = load_rollouts(collect(policy_path, collect_config, workers=2, out=tmp_path / "ray.hdf5"))
     set_backend("local")
     local = load_rollouts(collect(policy_path, collect_config, workers=1, out=tmp_path / "local.hdf5"))
-    assert [r.meta["seed"] for r in on_ray] == [r.meta["seed"] for r in local] == [11, 12, 13]
+    assert [r.seed for r in on_ray] == [r.seed for r in local] == [11, 12, 13]
     for a, b in zip(local, on_ray):
         np.testing.assert_array_equal(a.features, b.features)
         np.testing.assert_array_equal(a.frames, b.frames)

@@ -178,7 +178,7 @@ def test_rollout_features_are_the_policy_hidden_state_and_action(short_rollouts)
         np.testing.assert_allclose(rollout.features[:, :policy.config.hidden_dim], h, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(rollout.features[:, policy.config.hidden_dim:], a, rtol=1e-5, atol=1e-5)
         assert rollout.frames.shape == (25, 84, 84, 3) and rollout.frames.dtype == np.uint8
-        assert rollout.meta["variant"] == "in_domain" and rollout.meta["seed"] in (7, 8)
+        assert rollout.meta["variant"] == "in_domain" and rollout.seed in (7, 8)
     from fgbench.hdf5io import read_dataset
 
     for ep in read_dataset(path):  # the stored actions are the decoded ones
@@ -270,7 +270,7 @@ def test_checkpoint_selection_keeps_the_most_successful_candidate_and_guards_its
 
     def rigged(path, with_frames=True):  # the step-50 candidate "succeeds" once; the rollouts are real
         rollouts = real_load(path, with_frames=with_frames)
-        calls.append((path.name, [r.meta["seed"] for r in rollouts], len(rollouts[0])))
+        calls.append((path.name, [r.seed for r in rollouts], len(rollouts[0])))
         for r in rollouts:
             r.success = path.name == "step50.hdf5"
         return rollouts

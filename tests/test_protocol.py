@@ -46,12 +46,12 @@ def disturbed(tmp_path_factory):
 def test_disturbances_are_recorded_and_applied_at_their_step(disturbed):
     clean, moved, noisy = disturbed[None], disturbed["displace_object"], disturbed["action_noise"]
     for r in moved:
-        assert r.meta["condition"] == "in_domain+displace_object" and r.meta["disturbance_start"] == 25
+        assert r.condition == "in_domain+displace_object" and r.disturbance_start == 25
     for a, b in zip(clean, moved):  # same seed: identical until the jump, then the cube is 5 cm away
         np.testing.assert_array_equal(a.obs["object"][:25], b.obs["object"][:25])
         np.testing.assert_allclose(b.obs["object"][25, 1] - a.obs["object"][25, 1], 0.05, atol=0.01)
     for a, b in zip(clean, noisy):  # noise starts at step 15: features identical before, differ after
-        assert noisy[0].meta["disturbance_start"] == 15
+        assert noisy[0].disturbance_start == 15
         np.testing.assert_array_equal(a.features[:16], b.features[:16])
         assert not np.array_equal(a.features[16:35], b.features[16:35])
 
@@ -65,7 +65,7 @@ def test_fixed_length_rollouts_keep_the_first_success_time(disturbed):
 
 def _synthetic(lengths_fail, lengths_ok, seed=0):
     rng = np.random.default_rng(seed)
-    make = lambda n, ok: Rollout(features=rng.normal(size=(n, 3)), success=ok, meta={"condition": "in_domain"})  # noqa
+    make = lambda n, ok: Rollout(features=rng.normal(size=(n, 3)), success=ok, condition="in_domain")  # noqa
     return [make(n, False) for n in lengths_fail] + [make(n, True) for n in lengths_ok]
 
 
@@ -86,7 +86,7 @@ def test_episode_length_wins_when_only_length_differs_and_is_chance_at_fixed_len
 
 def test_pools_and_the_insufficient_flag():
     def r(cond, ok):
-        return Rollout(features=np.zeros((2, 1)), success=ok, meta={"condition": cond})
+        return Rollout(features=np.zeros((2, 1)), success=ok, condition=cond)
 
     test = [r("in_domain", True)] * 3 + [r("in_domain", False)] + [r("ood_x", False)] * 2 + [r("ood_x", True)]
     pools = _pools(test)
@@ -169,3 +169,20 @@ def test_fit_version_ignores_protocol_edits_that_code_version_sees(monkeypatch):
     monkeypatch.setattr(Path, "read_text", edited)
     assert D.fit_version("mahalanobis") == fit  # fit code is read function by function, not the file
     assert D.code_version("mahalanobis") != code
+
+
+def test_fit_version_sees_the_helper_modules_a_detector_imports(monkeypatch):
+    """An edit to baselines/_features.py (deep_svdd's input handling) or _vision.py (anomalyclip's
+    image pipeline) must invalidate the fits that use them, and only those."""
+    from pathlib import Path
+
+    from fgbench.protocols import detection as D
+
+    before = {d: D.fit_version(d) for d in ("deep_svdd", "anomalyclip", "mahalanobis")}
+    real_read = Path.read_text
+    for helper, user in (("_features.py", "deep_svdd"), ("_vision.py", "anomalyclip")):
+        edited = lambda self, *a, helper=helper, **k: real_read(self, *a, **k) + ("\n# edit" if self.name == helper else "")  # noqa
+        monkeypatch.setattr(Path, "read_text", edited)
+        assert D.fit_version(user) != before[user]
+        assert D.fit_version("mahalanobis") == before["mahalanobis"]  # distance.py imports neither
+        monkeypatch.setattr(Path, "read_text", real_read)

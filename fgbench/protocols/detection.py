@@ -21,6 +21,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
@@ -54,7 +55,7 @@ class RolloutSets:
 
     @property
     def conditions(self) -> list[str]:
-        return list(dict.fromkeys(r.meta["condition"] for r in self.test))
+        return list(dict.fromkeys(r.condition for r in self.test))
 
 
 def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
@@ -94,7 +95,7 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
 
 def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
     """Pool name -> indices into `test`."""
-    cond = np.array([r.meta["condition"] for r in test])
+    cond = np.array([r.condition for r in test])
     fail = np.array([not r.success for r in test])
     pools = {"pooled": np.arange(len(test))}
     for c in dict.fromkeys(cond):
@@ -145,8 +146,9 @@ def fit_and_calibrate(detector: str, seed: int, sets: RolloutSets, profile: Prof
     thread, wherever it runs: a fit's floats then do not depend on --workers or on which protocol
     fitted (and cached) it first."""
     cls = get_detector(detector)
-    det = cls(seed=seed, **profile.detector_config.get(detector, {}))
-    train = sets.train if det.needs_failures else [r for r in sets.train if r.success]
+    config = profile.detector_config.get(detector, {})
+    det = cls(seed=seed, **config)
+    train = sets.train if cls.traits(**config).needs_failures else [r for r in sets.train if r.success]
     calib = [r for r in sets.calib if r.success]
     with one_torch_thread():
         start = time.perf_counter()
@@ -208,7 +210,7 @@ ERROR_METRIC = "error"  # the metric of the one row that stands for an evaluatio
 def checked_scores(detector: str, method: str, rollout: Rollout, scores) -> np.ndarray:
     """`scores`, the output of `<detector>.<method>` for `rollout`, as a float array, after
     checking that it holds one finite score per step."""
-    where = f"the {len(rollout)}-step rollout seed {rollout.meta.get('seed', '?')} ({rollout.meta.get('condition', '?')})"
+    where = f"the {len(rollout)}-step rollout seed {rollout.seed} ({rollout.condition})"
     try:
         values = np.asarray(scores, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -239,8 +241,8 @@ def check_streaming(detector: str, det: Detector, rollout: Rollout, batch: np.nd
     if differ.size:
         t = differ[0]
         raise DetectorOutputError(
-            f"{detector}: step() gave {streamed[t]!r} at step {t} of rollout seed {rollout.meta.get('seed', '?')} "
-            f"({rollout.meta.get('condition', '?')}), score() gave {batch[t]!r}; score(rollout) must equal streaming "
+            f"{detector}: step() gave {streamed[t]!r} at step {t} of rollout seed {rollout.seed} "
+            f"({rollout.condition}), score() gave {batch[t]!r}; score(rollout) must equal streaming "
             "it through reset() and step()")
     return ms
 
@@ -270,7 +272,7 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     reason = cls.unavailable_reason(**config)
     if reason is not None:
         return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"), "reason": reason}]
-    if cls.consumes == "images" and any(r.frames is None for r in sets.train[:1] + sets.test[:1]):
+    if cls.traits(**config).consumes == "images" and any(r.frames is None for r in sets.train[:1] + sets.test[:1]):
         return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"),
                  "reason": "reads camera frames, but these rollouts have none: set record_frames = true in the profile"}]
     fitted = calibrated_detector(detector, seed, sets, profile, task, modality, force=force)
@@ -299,7 +301,7 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     for name, cut in cutoffs.items():
         rows.append({**base, "pool": "all", "metric": f"{name}_cutoff_step", "value": float(cut), "reason": ""})
     # false alarms on OoD rollouts that still succeeded
-    ood_ok = [i for i, r in enumerate(sets.test) if r.success and r.meta["condition"] != IN_DOMAIN]
+    ood_ok = [i for i, r in enumerate(sets.test) if r.success and r.condition != IN_DOMAIN]
     if np.isfinite(tau.value) and ood_ok:
         rate = float(np.mean([M.trajectory_scores([test_scores[i]])[0] > tau.value for i in ood_ok]))
         rows.append({**base, "pool": "pooled", "metric": "ood_success_false_alarm_rate", "value": rate, "reason": ""})
@@ -327,18 +329,39 @@ def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau)
         with open(tmp, "wb") as f:
             np.savez_compressed(
                 f, threshold=tau, success=np.array([r.success for r in sets.test]),
-                condition=np.array([r.meta["condition"] for r in sets.test]),
+                condition=np.array([r.condition for r in sets.test]),
                 **{f"scores_{i}": s for i, s in enumerate(scores)})
 
     cache.ensure(scores_path(task, modality, detector, seed, sets.files), make, force=True)
 
 
+def _detector_modules(cls: type) -> list[ModuleType]:
+    """The modules a detector's fit can depend on: those of its class and bases and, transitively,
+    every module of the same packages (fgbench, a plug-in's own) that they import, such as the
+    shared helpers in baselines/_features.py. Third-party libraries are versioned by provenance."""
+    def top(name: str) -> str:
+        return name.split(".")[0]
+
+    roots = [sys.modules[c.__module__] for c in cls.__mro__ if c.__module__ in sys.modules]
+    packages = {top(m.__name__) for m in roots} - set(sys.stdlib_module_names) - {"builtins"}
+    seen: dict[str, ModuleType] = {}
+    todo = [m for m in roots if top(m.__name__) in packages]
+    while todo:
+        module = todo.pop()
+        if module.__name__ in seen:
+            continue
+        seen[module.__name__] = module
+        for value in vars(module).values():
+            name = value.__name__ if isinstance(value, ModuleType) else getattr(value, "__module__", None)
+            if isinstance(name, str) and top(name) in packages and name in sys.modules and name not in seen:
+                todo.append(sys.modules[name])
+    return [seen[name] for name in sorted(seen)]
+
+
 def _detector_sources(detector: str) -> list[str]:
-    """Source of the modules of a detector's class and its bases (a plug-in's own package too)."""
-    modules = {sys.modules[c.__module__] for c in get_detector(detector).__mro__
-               if c.__module__ in sys.modules and c.__module__.split(".")[0] not in sys.stdlib_module_names}
-    files = sorted({inspect.getsourcefile(m) for m in modules} - {None})
-    return [Path(f).read_text() for f in files]
+    """Source of every module `_detector_modules` finds for a detector, in name order."""
+    files = [inspect.getsourcefile(m) for m in _detector_modules(get_detector(detector))]
+    return [Path(f).read_text() for f in files if f is not None]
 
 
 def fit_version(detector: str) -> str:

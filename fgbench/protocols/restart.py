@@ -434,8 +434,8 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
     # the episode logic is this module: editing it reruns the episodes instead of reusing stale ones
     protocol_code = cache.config_hash(Path(__file__).read_text())
     for detector in detectors:
-        with_image = get_detector(detector).consumes == "images"
         config = profile.detector_config.get(detector, {})
+        with_image = get_detector(detector).traits(**config).consumes == "images"
         figure_record, headline = None, "paper" if "paper" in settings else settings[0]
         for seed in seeds:
             fitted = calibrated_detector(detector, seed, sets, profile, task, modality)

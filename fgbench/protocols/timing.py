@@ -283,7 +283,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                 rs = rollouts[case]
                 scores = [det.score(r) for r in rs]
                 success = np.array([r.success for r in rs])
-                onsets = np.array([int(r.meta["disturbance_start"]) for r in rs])
+                onsets = np.array([r.disturbance_start for r in rs])
                 end = onsets + d.duration if case == "slip" else None
                 cb = {**base, "case": case, "disturbance": d.name}
                 rows.append({**cb, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason})

@@ -32,6 +32,8 @@ class ZScore(Detector):
         return self._z(rollout.features)
 
     def _z(self, f: np.ndarray) -> np.ndarray:
+        if not hasattr(self, "mean"):
+            raise FgbenchError("zscore is not fitted: call fit() before scoring")
         if f.shape[-1] != len(self.mean):
             raise FgbenchError(f"zscore was fitted on {len(self.mean)}-d features, got {f.shape[-1]}-d")
         return np.abs((f - self.mean) / self.std).max(-1)

@@ -1,0 +1,196 @@
+"""The conformance kit: what fgbench requires of a detector, runnable in a plug-in's own tests.
+
+    from fgbench.testing import check_detector
+
+    def test_my_detector_conforms():
+        check_detector(MyDetector, window=8)   # keyword arguments: the detector's config
+
+`check_detector` fits the detector on synthetic rollouts (random-walk features [h, a], low-dim
+observations and small camera frames; failures jump halfway) the way the detection protocol does,
+and checks the contract of `fgbench.detector`:
+
+  config     `__init__` keeps the seed and config (`**config` passed on to Detector.__init__) and
+             sets no trait (`consumes`, `needs_failures`, ...) on the instance
+  unfitted   `step`/`score` before `fit` raise an FgbenchError (or give the fitted scores, for a
+             detector whose fit learns nothing)
+  fit        fits on successes only, unless it declares `needs_failures`
+  finite     one finite score per step
+  streaming  `score(rollout)` equals streaming the rollout through `reset()` and `step()`
+  causal     changing steps t.. of a rollout changes no score before t
+  seeded     two fits with the same seed give the same scores
+  pickles    a pickled and reloaded fit gives the same scores (fits are cached as pickles)
+
+Every failed check is listed in one ConformanceError (an AssertionError, so pytest shows it).
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import fields, replace
+
+import numpy as np
+
+from fgbench.data import Rollout
+from fgbench.detector import Detector, Traits, get_detector
+from fgbench.errors import FgbenchError
+
+TOLERANCE = 1e-5  # the protocol's: streamed and batch scores agree up to summation order
+CHECKS = ("config", "unfitted", "fit", "finite", "streaming", "causal", "seeded", "pickles")
+
+
+class ConformanceError(AssertionError):
+    """A detector breaks the contract; the message lists each failed check and its fix."""
+
+
+def synthetic_rollouts(n: int, *, fail_every: int = 0, steps: int = 24, hidden_dim: int = 4, action_dim: int = 2,
+                       image_size: int = 32, frames: bool = True, seed: int = 0) -> list[Rollout]:
+    """`n` episodes of `steps` steps: a random walk in features [h, a] (hidden_dim + action_dim),
+    two low-dim observation keys derived from it, and, with `frames`, camera frames of a grey
+    square that moves with it. Every `fail_every`-th rollout (0: none) fails: from halfway its
+    features jump by 3 in every dimension and a bright patch appears in its frames."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        fail = fail_every > 0 and i % fail_every == 0
+        f = np.cumsum(rng.normal(0, 0.1, (steps, hidden_dim + action_dim)), 0)
+        if fail:
+            f[steps // 2:] += 3.0
+        obs = {"object": np.tanh(f[:, :3]), "robot0_eef_pos": f[:, -3:] * 0.5}
+        images = None
+        if frames:
+            images = np.full((steps, image_size, image_size, 3), 90, dtype=np.uint8)
+            images += rng.integers(0, 12, images.shape, dtype=np.uint8)
+            for t in range(steps):
+                r, c = (np.clip((0.5 + 0.2 * np.tanh(f[t, :2])) * image_size, 4, image_size - 12)).astype(int)
+                images[t, r:r + 8, c:c + 8] = 160
+                if fail and t >= steps // 2:
+                    images[t, :image_size // 3, :image_size // 3] = 250
+        out.append(Rollout(features=f, success=not fail, obs=obs, frames=images, action_dim=action_dim,
+                           first_success_step=None if fail else steps - 1, seed=seed * 1000 + i))
+    return out
+
+
+def _altered_from(rollout: Rollout, t: int) -> Rollout:
+    """`rollout` with every input from step t on changed (features, observations and frames)."""
+    features = rollout.features.copy()
+    features[t:] = -3.0 * features[t:] + 5.0
+    obs = {k: np.concatenate([v[:t], v[t:] + 5.0]) for k, v in rollout.obs.items()}
+    frames = None if rollout.frames is None else np.concatenate([rollout.frames[:t], 255 - rollout.frames[t:]])
+    return replace(rollout, features=features, obs=obs, frames=frames, success=False)
+
+
+def _first_difference(a: np.ndarray, b: np.ndarray) -> int | None:
+    differ = np.flatnonzero(~np.isclose(a, b, rtol=TOLERANCE, atol=TOLERANCE))
+    return int(differ[0]) if differ.size else None
+
+
+def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int = 24, rollouts: int = 8,
+                   **config) -> list[str]:
+    """Run the conformance checks on `detector` (a class or a registered name) configured with
+    `config`; returns the names of the checks it passed, raises ConformanceError listing those it
+    failed. `steps` and `rollouts` size the synthetic sets (smaller for slow image detectors)."""
+    from fgbench.parallel import one_torch_thread
+    from fgbench.protocols.detection import DetectorOutputError, check_streaming, checked_scores
+
+    cls = get_detector(detector) if isinstance(detector, str) else detector
+    name = cls.name or cls.__name__
+    if not (isinstance(cls, type) and issubclass(cls, Detector)):
+        raise ConformanceError(f"{name} is not a subclass of fgbench.detector.Detector")
+    traits = cls.traits(**config)
+    if not isinstance(traits, Traits) or traits.consumes not in ("features", "low_dim", "images"):
+        raise ConformanceError(f"{name}.traits() returned {traits!r}; return a Traits whose consumes is "
+                               "'features', 'low_dim' or 'images'")
+    reason = cls.unavailable_reason(**config)
+    if reason is not None:
+        raise ConformanceError(f"{name} cannot run here ({reason}); check it with a config that can, e.g. a tiny "
+                               "test model")
+
+    frames = traits.consumes == "images"
+    train = synthetic_rollouts(rollouts, fail_every=4 if traits.needs_failures else 0, steps=steps, frames=frames,
+                               seed=1)
+    evaluation = synthetic_rollouts(4, fail_every=2, steps=steps, frames=frames, seed=2)
+    failed: dict[str, str] = {}
+
+    def fitted() -> Detector:
+        det = cls(seed=seed, **config)
+        det.fit(train)
+        return det
+
+    def scores_of(det: Detector) -> list[np.ndarray]:
+        return [checked_scores(name, "score", r, det.score(r)) for r in evaluation]
+
+    with one_torch_thread():  # as the protocol fits and scores
+        fresh = cls(seed=seed, **config)
+        if fresh.seed != seed or getattr(fresh, "config", None) != config:
+            failed["config"] = (f"the instance has seed={getattr(fresh, 'seed', None)!r}, config="
+                                f"{getattr(fresh, 'config', None)!r}; pass seed and **config on to "
+                                "super().__init__(seed=seed, **config)")
+        shadowed = sorted({f.name for f in fields(Traits)} & set(vars(fresh)))
+        if shadowed:
+            problem = (f"__init__ sets {shadowed} on the instance, which the protocols never read; override the "
+                       "classmethod traits(**config) instead")
+            failed["config"] = f"{failed['config']}; and {problem}" if "config" in failed else problem
+        try:
+            unfitted = [np.asarray(fresh.score(r), dtype=np.float64) for r in evaluation[:1]]
+        except FgbenchError:
+            unfitted = None  # the clear error asked for
+        except Exception as exc:  # noqa: BLE001 - any other exception is the finding
+            unfitted = None
+            failed["unfitted"] = (f"score() before fit() raised {type(exc).__name__}: {exc}; raise an FgbenchError "
+                                  "that says to call fit() first")
+
+        try:
+            det = fitted()
+        except Exception as exc:  # noqa: BLE001
+            on = "successes and failures" if traits.needs_failures else "successes only"
+            failed["fit"] = f"fit() on {len(train)} synthetic training rollouts ({on}) raised {type(exc).__name__}: {exc}"
+            return _report(name, failed)
+        try:
+            batch = scores_of(det)
+        except DetectorOutputError as exc:
+            failed["finite"] = str(exc)
+            return _report(name, failed)
+
+        if unfitted is not None and _first_difference(unfitted[0], batch[0]) is not None:
+            failed["unfitted"] = ("score() before fit() returned scores other than after fit(); raise an "
+                                  "FgbenchError that says to call fit() first")
+        for rollout, scores in zip(evaluation, batch):
+            try:
+                check_streaming(name, det, rollout, scores, len(rollout))
+            except DetectorOutputError as exc:
+                failed.setdefault("streaming", str(exc))
+            for t in (len(rollout) // 3, 2 * len(rollout) // 3):
+                later = np.asarray(det.score(_altered_from(rollout, t)), dtype=np.float64)
+                moved = _first_difference(later[:t], scores[:t])
+                if moved is not None and "causal" not in failed:
+                    failed["causal"] = (f"changing steps {t}.. of a {len(rollout)}-step rollout changed the score of "
+                                        f"step {moved} from {scores[moved]!r} to {later[moved]!r}; a step's score "
+                                        "may depend only on the steps up to it")
+        again = scores_of(fitted())
+        for i, (a, b) in enumerate(zip(batch, again)):
+            t = _first_difference(a, b)
+            if t is not None:
+                failed["seeded"] = (f"two fits with seed {seed} scored step {t} of rollout {i} {a[t]!r} and {b[t]!r}; "
+                                    "derive every random draw from self.seed (np.random.default_rng(self.seed), "
+                                    "torch.Generator().manual_seed(self.seed))")
+                break
+        try:
+            reloaded = pickle.loads(pickle.dumps(det))
+            for i, (a, b) in enumerate(zip(batch, scores_of(reloaded))):
+                t = _first_difference(a, b)
+                if t is not None:
+                    failed["pickles"] = (f"after pickling, step {t} of rollout {i} scored {b[t]!r} instead of "
+                                         f"{a[t]!r}; keep everything score() needs in picklable attributes")
+                    break
+        except Exception as exc:  # noqa: BLE001
+            failed["pickles"] = (f"pickling the fitted detector failed ({type(exc).__name__}: {exc}); fits are cached "
+                                 "as pickles: keep lambdas, open files and generators out of its attributes or "
+                                 "implement __getstate__")
+    return _report(name, failed)
+
+
+def _report(name: str, failed: dict[str, str]) -> list[str]:
+    if failed:
+        lines = "\n".join(f"  - {check}: {why}" for check, why in failed.items())
+        raise ConformanceError(f"{name} fails {len(failed)} conformance check(s):\n{lines}")
+    return list(CHECKS)
