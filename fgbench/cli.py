@@ -341,17 +341,40 @@ def _log(message: str) -> None:
     runlog.logger.info(message)
 
 
-def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> None:
-    from fgbench.protocols.detection import errors, run_detection, summary
-    from fgbench.runlog import logger, stage
+def _errors_in(path, protocol: str, task: str, modality: str, detectors, seeds) -> list[tuple]:
+    """The `error` rows this command's (detector, seed) evaluations left in a results table."""
+    from fgbench.protocols.detection import errors
 
+    return [(protocol, task, modality, *e) for e in errors(path, task, modality, list(detectors), seeds)]
+
+
+def _exit_if_errors(failed: list[tuple]) -> None:
+    """Said at the end, after everything the other detectors could compute: each error, exit 1."""
+    from fgbench.runlog import logger
+
+    if not failed:
+        return
+    for protocol, t, mod, det, seed, why in failed:
+        logger.info("error: %s %s/%s %s seed %s: %s", protocol, t, mod, det, seed, why)
+        err_console.print(f"[bold red]error[/] {protocol} {t}/{mod} {det} seed {seed}: {escape(why)}",
+                          highlight=False)
+    err_console.print(f"{len(failed)} detector evaluation(s) failed; their rows say `error`. Fix them and run "
+                      "again: only those are recomputed.", highlight=False)
+    raise typer.Exit(1)
+
+
+def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> None:
+    from fgbench.protocols.detection import run_detection, summary
+    from fgbench.runlog import stage
+
+    seeds = seed_list if seed_list is not None else list(range(prof.detector_seeds))
     failed = []
     for t, mod in cells:
         with stage(f"detection {t}/{mod}"):
             path = _guard(run_detection, t, mod, detectors, prof, seeds=seed_list, workers=workers, force=force,
                           log=log)
         console.print(_summary_table(summary(path, t, mod, detectors), f"{t} / {mod}: pooled test set  -> {path}"))
-        failed += [(t, mod, *e) for e in errors(path, t, mod, detectors)]
+        failed += _errors_in(path, "detection", t, mod, detectors, seeds)
     if all_:  # the rest of the profile's grid, then the leaderboard
         from fgbench import leaderboard as lb
         from fgbench.protocols.ablation import run_ablation
@@ -363,12 +386,14 @@ def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> 
             with stage(f"timing {t}/{mod}"):
                 path = _guard(run_timing, t, mod, detectors, prof, seeds=seed_list, workers=workers, log=log)
             log(f"timing {t}/{mod} -> {path}")
+            failed += _errors_in(path, "timing", t, mod, detectors, seeds)
         for t, mod in prof.cells(prof.restart_cells):
+            restart_seeds = seed_list or list(range(prof.restart_seeds))
             with stage(f"restart {t}/{mod}"):
-                path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof,
-                              seeds=seed_list or list(range(prof.restart_seeds)), workers=workers, force=force,
-                              log=log)
+                path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof, seeds=restart_seeds,
+                              workers=workers, force=force, log=log)
             log(f"restart {t}/{mod} -> {path}")
+            failed += _errors_in(path, "restart", t, mod, prof.restart_detectors, restart_seeds)
         for t, mod in prof.cells(prof.ablation_cells):
             with stage(f"ablation {t}/{mod}"):
                 path = _guard(run_ablation, t, mod, prof, seeds=list(range(prof.ablation_seeds)), workers=workers,
@@ -376,13 +401,7 @@ def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> 
             log(f"ablation {t}/{mod} -> {path}")
         board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
         log(f"leaderboard -> {board}")
-    if failed:  # said at the end, after everything the others could compute
-        for t, mod, det, seed, why in failed:
-            logger.info("error: %s/%s %s seed %s: %s", t, mod, det, seed, why)
-            err_console.print(f"[bold red]error[/] {t}/{mod} {det} seed {seed}: {why}", highlight=False)
-        err_console.print(f"{len(failed)} detector evaluation(s) failed; their rows say `error`. Fix them and run "
-                          "again: only those are recomputed.", highlight=False)
-        raise typer.Exit(1)
+    _exit_if_errors(failed)
 
 
 def _summary_table(rows: list[dict], title: str) -> Table:
@@ -433,6 +452,8 @@ def restart(
                       log=_log)
     console.print(f"[bold]{task} / {modality}[/] restart (mean over seeds)  -> {path}")
     console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
+    _exit_if_errors(_errors_in(path, "restart", task, modality, detector or ["failguard"],
+                               list(range(seeds if seeds is not None else prof.detector_seeds))))
 
 
 @app.command("timing")
@@ -463,6 +484,8 @@ def timing(
                       within=recover_within, workers=workers, log=_log)
     console.print(f"[bold]{task} / {modality}[/] timing (shift: failed rollouts; slip: recovered ones)  -> {path}")
     console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
+    _exit_if_errors(_errors_in(path, "timing", task, modality, detector or list(prof.detectors),
+                               list(range(seeds if seeds is not None else prof.detector_seeds))))
 
 
 @app.command("ablate")

@@ -22,3 +22,12 @@ class UnknownNameError(FgbenchError, KeyError):
 
 class SpecError(FgbenchError, ValueError):
     """A task or profile file that does not follow the schema."""
+
+
+def one_line(exc: BaseException, limit: int = 500) -> str:
+    """An exception as the one-line reason of a results row: fgbench's own messages as they are,
+    anything else prefixed with its type (a detector's own bug: `ZeroDivisionError: ...`)."""
+    message = " ".join(str(exc).split()) or type(exc).__name__
+    if not isinstance(exc, FgbenchError):
+        message = f"{type(exc).__name__}: {message}"
+    return message[:limit]

@@ -38,11 +38,21 @@ def test_every_built_in_input_option_passes_the_kit():
     check_detector("failguard", **KIT_CONFIG["failguard"], train_on="mixed")  # an oracle: fits on failures too
 
 
-def test_the_example_plugin_passes_the_kit(monkeypatch):
-    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "examples" / "fgbench-zscore"))
-    from fgbench_zscore import ZScore
+def test_the_example_plugin_s_own_tests_pass(monkeypatch):
+    """examples/fgbench-zscore/tests, run as its author would after `pip install -e` (which the
+    path entry stands in for): the kit and a behaviour test."""
+    import importlib.util
 
-    assert check_detector(ZScore) == list(CHECKS)
+    example = Path(__file__).resolve().parent.parent / "examples" / "fgbench-zscore"
+    monkeypatch.syspath_prepend(str(example))
+    spec = importlib.util.spec_from_file_location("example_tests", example / "tests" / "test_zscore.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    tests = [getattr(module, n) for n in dir(module) if n.startswith("test_")]
+    assert len(tests) == 2
+    for test in tests:
+        test()
+    assert check_detector(module.ZScore) == list(CHECKS)
     sys.modules.pop("fgbench_zscore", None)
 
 

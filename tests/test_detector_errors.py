@@ -104,7 +104,7 @@ def test_run_goes_on_after_an_error_and_exits_1(registered, monkeypatch, tmp_pat
     result = CliRunner().invoke(cli.app, ["run", "--task", "lift", "--profile", "smoke", "-d", "knn",
                                           "-d", "fit_raises"], env={"COLUMNS": "200"})
     assert result.exit_code == 1, result.output
-    assert "error lift/low_dim fit_raises seed 0: RuntimeError: my fit is broken" in result.output
+    assert "error detection lift/low_dim fit_raises seed 0: RuntimeError: my fit is broken" in result.output
     assert "1 detector evaluation(s) failed" in result.output
     # the closing table: one row per detector, a score or why there is none
     knn = next(line for line in result.output.splitlines() if "knn" in line)

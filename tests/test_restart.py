@@ -11,6 +11,7 @@ import pytest
 from fgbench.protocols.restart import (MAX_RESTARTS, RESTART_SEED_STRIDE, AttemptPlan, draw_disturbance,
                                        pick_episode, plan_attempts, plot_restart_episode, run_attempt, run_episode,
                                        summarise)
+from fgbench.detector import Detector
 from fgbench.taskspec import DisturbanceSpec
 
 PUSH = DisturbanceSpec(name="push", kind="displace", start=2, joint="obj", offset=(0.0, 0.05, 0.0))
@@ -240,21 +241,43 @@ def test_restart_figure_is_drawn_from_an_episode_record(tmp_path):
 
 
 @pytest.mark.slow
+class _FitRaises(Detector):
+    """A method author's detector whose fit is broken: its rows say `error`, the others' are written."""
+
+    def fit(self, train):
+        raise RuntimeError("my fit is broken")
+
+    def reset(self):
+        pass
+
+    def step(self, frame):
+        return 0.0
+
+
 def test_restart_and_timing_smoke_runs_end_to_end(tmp_path, monkeypatch):
-    """`fgbench restart` and `fgbench timing` on the real Lift task, smoke profile, Mahalanobis, from an empty cache."""
+    """`fgbench restart` and `fgbench timing` on the real Lift task, smoke profile, Mahalanobis (and a
+    detector whose fit raises), from an empty cache."""
     from typer.testing import CliRunner
 
     from fgbench.cli import app
+    from fgbench.detector import DETECTORS
 
+    DETECTORS.names()
+    monkeypatch.setitem(DETECTORS._items, "fit_raises", _FitRaises)
     monkeypatch.setenv("FGBENCH_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results"))
     # smoke calibrates on 8 rollouts: alpha 0.25 gives a finite tau (0.05 would need 19 successes)
-    args = ["restart", "--task", "lift", "--profile", "smoke", "--detector", "mahalanobis", "--episodes", "4",
-            "--alpha", "0.25", "--p-disturb", "0.5", "--setting", "paper", "--setting", "strict", "--workers", "1"]
+    args = ["restart", "--task", "lift", "--profile", "smoke", "--detector", "fit_raises", "--detector", "mahalanobis",
+            "--episodes", "4", "--alpha", "0.25", "--p-disturb", "0.5", "--setting", "paper", "--setting", "strict",
+            "--workers", "1"]
     result = CliRunner().invoke(app, args, env={"COLUMNS": "200"})
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 1, result.output  # the broken detector, said at the end
+    assert "error restart lift/low_dim fit_raises seed 0: RuntimeError: my fit is broken" in result.output
     df = pd.read_csv(tmp_path / "results" / "smoke" / "restart.csv")
-    assert set(df.setting) == {"paper", "strict"} and set(df.detector) == {"mahalanobis"}
+    broken = df[df.detector == "fit_raises"]
+    assert set(broken.metric) == {"error"} and set(broken.setting) == {"paper", "strict"}
+    df = df[df.detector == "mahalanobis"]
+    assert set(df.setting) == {"paper", "strict"}
     allp = df[df["pool"] == "all"].set_index(["setting", "metric"]).value
     for s in ("paper", "strict"):
         assert allp[(s, "episodes")] == 4
@@ -272,7 +295,7 @@ def test_restart_and_timing_smoke_runs_end_to_end(tmp_path, monkeypatch):
     assert len(detail["episodes"]) == 4 and all(e["attempts"][0]["scores"] for e in detail["episodes"])
     # a second run reuses the cached episodes
     again = CliRunner().invoke(app, args)
-    assert again.exit_code == 0 and "restart mahalanobis seed 0" not in again.output
+    assert again.exit_code == 1 and "restart mahalanobis seed 0" not in again.output
 
     # stops on the real env, in this process (the worker function itself); MuJoCo re-runs of a
     # stopped attempt replay it exactly, so false stops are measured on the same run. tau comes from
@@ -299,10 +322,14 @@ def test_restart_and_timing_smoke_runs_end_to_end(tmp_path, monkeypatch):
     assert paper["disturbance"] and all(a["disturbance"] == "" for a in paper["attempts"][1:])
 
     # the timing protocol on the same cache (the fitted detector is shared): rows and figure
-    result = CliRunner().invoke(app, ["timing", "--task", "lift", "--profile", "smoke", "-d", "mahalanobis",
-                                      "--alpha", "0.25", "--n", "2", "--workers", "1"], env={"COLUMNS": "200"})
-    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(app, ["timing", "--task", "lift", "--profile", "smoke", "-d", "fit_raises", "-d",
+                                      "mahalanobis", "--alpha", "0.25", "--n", "2", "--workers", "1"],
+                                env={"COLUMNS": "200"})
+    assert result.exit_code == 1, result.output
+    assert "error timing lift/low_dim fit_raises seed 0: RuntimeError: my fit is broken" in result.output
     tm = pd.read_csv(tmp_path / "results" / "smoke" / "timing.csv")
+    assert set(tm[tm.detector == "fit_raises"].metric) == {"error"}
+    tm = tm[tm.detector == "mahalanobis"]
     assert set(tm.case) == {"shift", "slip"} and {"detected_fraction", "returns_below_tau_within_n"} <= set(tm.metric)
     onset = tm[(tm.metric == "onset_step") & (tm.case == "shift")].value.iloc[0]
     assert onset == 25  # lift's displace_object step

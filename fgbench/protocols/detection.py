@@ -28,7 +28,7 @@ import numpy as np
 from fgbench import cache, metrics as M
 from fgbench.data import Rollout
 from fgbench.detector import Detector, get_detector
-from fgbench.errors import FgbenchError
+from fgbench.errors import FgbenchError, one_line
 from fgbench.parallel import one_torch_thread, run_parallel
 from fgbench.pipeline import ensure_policy
 from fgbench.profile import Profile
@@ -207,10 +207,14 @@ STREAM_RTOL = 1e-5  # streamed and batch scores of one rollout: the same floats,
 ERROR_METRIC = "error"  # the metric of the one row that stands for an evaluation that raised
 
 
+def _which(rollout: Rollout) -> str:
+    return f"rollout seed {'?' if rollout.seed is None else rollout.seed} ({rollout.condition})"
+
+
 def checked_scores(detector: str, method: str, rollout: Rollout, scores) -> np.ndarray:
     """`scores`, the output of `<detector>.<method>` for `rollout`, as a float array, after
     checking that it holds one finite score per step."""
-    where = f"the {len(rollout)}-step rollout seed {rollout.seed} ({rollout.condition})"
+    where = f"the {len(rollout)}-step {_which(rollout)}"
     try:
         values = np.asarray(scores, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -241,8 +245,8 @@ def check_streaming(detector: str, det: Detector, rollout: Rollout, batch: np.nd
     if differ.size:
         t = differ[0]
         raise DetectorOutputError(
-            f"{detector}: step() gave {streamed[t]!r} at step {t} of rollout seed {rollout.seed} "
-            f"({rollout.condition}), score() gave {batch[t]!r}; score(rollout) must equal streaming "
+            f"{detector}: step() gave {streamed[t]!r} at step {t} of {_which(rollout)}, score() gave "
+            f"{batch[t]!r}; score(rollout) must equal streaming "
             "it through reset() and step()")
     return ms
 
@@ -256,11 +260,8 @@ def _base_row(detector: str, seed: int, sets: RolloutSets, profile: Profile, tas
 def error_rows(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
                exc: BaseException) -> list[dict]:
     """The row that stands for an evaluation that raised: metric `error`, the message as reason."""
-    message = " ".join(str(exc).split()) or type(exc).__name__
-    if not isinstance(exc, FgbenchError):
-        message = f"{type(exc).__name__}: {message}"
     return [{**_base_row(detector, seed, sets, profile, task, modality), "pool": "all", "metric": ERROR_METRIC,
-             "value": float("nan"), "reason": message[:500]}]
+             "value": float("nan"), "reason": one_line(exc)}]
 
 
 def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
@@ -464,14 +465,17 @@ def run_detection(task: str, modality: str, detectors: list[str], profile: Profi
     return out
 
 
-def errors(path: Path, task: str, modality: str, detectors: list[str]) -> list[tuple[str, int, str]]:
-    """(detector, seed, message) of each evaluation of `detectors` in the cell whose row in the
-    table at `path` is an `error`."""
+def errors(path: Path, task: str, modality: str, detectors: list[str],
+           seeds: list[int] | None = None) -> list[tuple[str, int, str]]:
+    """(detector, seed, message) of each evaluation of `detectors` (and `seeds`, None: any) in the
+    cell whose row in the table at `path` (any protocol's results) is an `error`, once each."""
     import pandas as pd
 
     df = pd.read_csv(path)
     df = df[(df.task == task) & (df.modality == modality) & df.detector.isin(detectors) & (df.metric == ERROR_METRIC)]
-    return [(r.detector, int(r.seed), str(r.reason)) for r in df.itertuples()]
+    if seeds is not None:
+        df = df[df.seed.isin(seeds)]
+    return list(dict.fromkeys((r.detector, int(r.seed), str(r.reason)) for r in df.itertuples()))
 
 
 def summary(path: Path, task: str, modality: str, detectors: list[str], pool: str = "pooled") -> list[dict]:

@@ -37,11 +37,11 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from fgbench import cache, metrics as M
-from fgbench.protocols.detection import calibrated_detector, load_detector_payload  # noqa: F401 (workers, tests)
+from fgbench.protocols.detection import ERROR_METRIC, calibrated_detector, load_detector_payload  # noqa: F401 (workers, tests)
 from fgbench.cache import atomic_path
 from fgbench.data import Frame
 from fgbench.envs import sim_key
-from fgbench.errors import FgbenchError
+from fgbench.errors import FgbenchError, one_line
 from fgbench.profile import Profile
 from fgbench.taskspec import DisturbanceSpec, get_task
 
@@ -434,50 +434,65 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
     # the episode logic is this module: editing it reruns the episodes instead of reusing stale ones
     protocol_code = cache.config_hash(Path(__file__).read_text())
     for detector in detectors:
+        cls = get_detector(detector)
         config = profile.detector_config.get(detector, {})
-        with_image = get_detector(detector).traits(**config).consumes == "images"
+        with_image = cls.traits(**config).consumes == "images"
         figure_record, headline = None, "paper" if "paper" in settings else settings[0]
         for seed in seeds:
-            fitted = calibrated_detector(detector, seed, sets, profile, task, modality)
-            det_path, tau = fitted.path, fitted.threshold
-            if not math.isfinite(tau.value):
-                log(f"warning: {detector} seed {seed}: tau = {tau.value} ({tau.reason}); the monitor never fires")
-            keys = {s: cache.artifact_path(
-                "restarts", f"{task}-{modality}-{detector}-s{seed}-{s}", cache.file_hash(det_path), protocol_code,
-                episode_seeds, p, max_restarts, horizon, spec.disturbances, *sim_key(), suffix=".json")
-                for s in settings}
-            todo = [s for s in settings if force or cache.check(keys[s]) is not None]
-            with cache.locks(keys[s] for s in todo):  # another run may be making them: wait, then look again
-                todo = [s for s in todo if cache.must_make(keys[s], force)]
-                if todo:
-                    log(f"{task}/{modality}: restart {detector} seed {seed} ({', '.join(todo)}), {n_episodes} episodes")
-                    jobs = [RestartJob(sets.policy_path, str(det_path), task, modality, es, tuple(todo), tau.value,
-                                       horizon, p, max_restarts, with_image) for es in episode_seeds]
-                    start = time.perf_counter()
-                    results = run_parallel(restart_job, jobs, workers=workers,
-                                           description=f"restart {task}/{modality}/{detector}")
-                    wall = time.perf_counter() - start
-                    for i, s in enumerate(todo):
-                        record = {"task": task, "modality": modality, "detector": detector, "seed": seed,
-                                  "setting": s, "tau": tau.value, "tau_reason": tau.reason, "wall_seconds": wall,
-                                  "settings_run_together": list(todo), "episodes": [r[i] for r in results]}
-                        cache.publish(keys[s], lambda tmp, text=json.dumps(record): tmp.write_text(text))
+            base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector,
+                    "seed": seed, "setting": "", "p_disturb": p, "max_restarts": max_restarts, "horizon": horizon,
+                    "alpha": profile.alpha,
+                    "episode_seeds": f"{episode_seeds[0]}-{episode_seeds[-1]}" if episode_seeds else "",
+                    "detector_config": json.dumps(config, sort_keys=True),
+                    "rollout_files": json.dumps({k: v for k, v in sets.files.items()
+                                                 if k in ("train", "calib", "policy")})}
+            reason = cls.unavailable_reason(**config)
+            if reason is not None:
+                log(f"{detector}: not run ({reason})")
+                upsert_rows(out, [{**base, "setting": s, "pool": "all", "metric": "not_run", "value": float("nan"),
+                                   "reason": reason, **prov} for s in settings], key=RESULT_KEY)
+                break
+            try:
+                fitted = calibrated_detector(detector, seed, sets, profile, task, modality)
+                det_path, tau = fitted.path, fitted.threshold
+                if not math.isfinite(tau.value):
+                    log(f"warning: {detector} seed {seed}: tau = {tau.value} ({tau.reason}); the monitor never fires")
+                keys = {s: cache.artifact_path(
+                    "restarts", f"{task}-{modality}-{detector}-s{seed}-{s}", cache.file_hash(det_path), protocol_code,
+                    episode_seeds, p, max_restarts, horizon, spec.disturbances, *sim_key(), suffix=".json")
+                    for s in settings}
+                todo = [s for s in settings if force or cache.check(keys[s]) is not None]
+                with cache.locks(keys[s] for s in todo):  # another run may be making them: wait, then look again
+                    todo = [s for s in todo if cache.must_make(keys[s], force)]
+                    if todo:
+                        log(f"{task}/{modality}: restart {detector} seed {seed} ({', '.join(todo)}), "
+                            f"{n_episodes} episodes")
+                        jobs = [RestartJob(sets.policy_path, str(det_path), task, modality, es, tuple(todo), tau.value,
+                                           horizon, p, max_restarts, with_image) for es in episode_seeds]
+                        start = time.perf_counter()
+                        results = run_parallel(restart_job, jobs, workers=workers,
+                                               description=f"restart {task}/{modality}/{detector}")
+                        wall = time.perf_counter() - start
+                        for i, s in enumerate(todo):
+                            record = {"task": task, "modality": modality, "detector": detector, "seed": seed,
+                                      "setting": s, "tau": tau.value, "tau_reason": tau.reason, "wall_seconds": wall,
+                                      "settings_run_together": list(todo), "episodes": [r[i] for r in results]}
+                            cache.publish(keys[s], lambda tmp, text=json.dumps(record): tmp.write_text(text))
+            except Exception as exc:  # noqa: BLE001 - a detector's own failure is its row, not the run's end
+                log(f"error: {detector} seed {seed}: {one_line(exc)}")
+                upsert_rows(out, [{**base, "setting": s, "pool": "all", "metric": ERROR_METRIC, "value": float("nan"),
+                                   "reason": one_line(exc), **prov} for s in settings], key=RESULT_KEY)
+                continue
             rows = []
             for s in settings:
                 record = json.loads(keys[s].read_text())
-                base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector,
-                        "seed": seed, "setting": s, "p_disturb": p, "max_restarts": max_restarts,
-                        "horizon": horizon, "alpha": profile.alpha,
-                        "episode_seeds": f"{episode_seeds[0]}-{episode_seeds[-1]}" if episode_seeds else "",
-                        "detector_config": json.dumps(config, sort_keys=True),
-                        "rollout_files": json.dumps({k: v for k, v in sets.files.items() if k in ("train", "calib", "policy")}), "detail": str(keys[s])}
-                rows += restart_rows(record["episodes"], base, tau, record["wall_seconds"],
-                                     record.get("settings_run_together", ()))
+                rows += restart_rows(record["episodes"], {**base, "setting": s, "detail": str(keys[s])}, tau,
+                                     record["wall_seconds"], record.get("settings_run_together", ()))
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
             if figure_record is None:  # Figure 2: the first seed, headline setting
                 figure_record = json.loads(keys[headline].read_text())
         figure = results_dir() / profile.name / "figures" / f"restart_{task}_{modality}_{detector}.png"
-        if plot_figure(figure_record, figure) is not None:
+        if figure_record is not None and plot_figure(figure_record, figure) is not None:
             log(f"figure: {figure}")
     return out
 

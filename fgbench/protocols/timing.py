@@ -31,7 +31,7 @@ import numpy as np
 
 from fgbench import cache, metrics as M
 from fgbench.cache import atomic_path
-from fgbench.errors import FgbenchError
+from fgbench.errors import FgbenchError, one_line
 from fgbench.profile import Profile
 from fgbench.taskspec import IN_DOMAIN, get_task
 
@@ -228,8 +228,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
     """Score shifted and slipped rollouts with every detector x seed; upsert results/<profile>/timing.csv
     and draw results/<profile>/figures/timing_<task>_<modality>.png (first seed)."""
     from fgbench.detector import get_detector
-    from fgbench.protocols.detection import SEED_BASE, collect_sets
-    from fgbench.protocols.detection import calibrated_detector
+    from fgbench.protocols.detection import ERROR_METRIC, SEED_BASE, collect_sets
     from fgbench.provenance import provenance
     from fgbench.results import results_dir, upsert_rows
     from fgbench.rollout import CollectConfig, collect, load_rollouts
@@ -276,24 +275,15 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                             key=RESULT_KEY)
                 break
             log(f"{task}/{modality}: timing {detector} seed {seed}")
-            fitted = calibrated_detector(detector, seed, sets, profile, task, modality)
-            det, tau = fitted.detector, fitted.threshold
-            rows = []
-            for case, d in cases.items():
-                rs = rollouts[case]
-                scores = [det.score(r) for r in rs]
-                success = np.array([r.success for r in rs])
-                onsets = np.array([r.disturbance_start for r in rs])
-                end = onsets + d.duration if case == "slip" else None
-                cb = {**base, "case": case, "disturbance": d.name}
-                rows.append({**cb, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason})
-                rows += [{**cb, **r}
-                         for r in case_rows(case, scores, success, onsets, tau.value, end, within, tau.reason)]
-                if seed == seeds[0]:
-                    panels.setdefault(detector, {})[case] = {
-                        "scores": scores, "success": success, "onset": int(np.median(onsets)),
-                        "end": None if end is None else int(np.median(end)), "tau": tau.value,
-                        "label": f"{case} ({d.name} at step {d.start})"}
+            try:
+                rows, seed_panels = _timing_rows(detector, seed, sets, profile, task, modality, cases, rollouts,
+                                                 base, within)
+            except Exception as exc:  # noqa: BLE001 - a detector's own failure is its row, not the run's end
+                log(f"error: {detector} seed {seed}: {one_line(exc)}")
+                rows, seed_panels = [{**base, "case": c, "disturbance": d.name, "pool": "all", "metric": ERROR_METRIC,
+                                      "value": float("nan"), "reason": one_line(exc)} for c, d in cases.items()], {}
+            if seed == seeds[0] and seed_panels:
+                panels[detector] = seed_panels
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
     if panels:
         figure = results_dir() / profile.name / "figures" / f"timing_{task}_{modality}.png"
@@ -301,6 +291,30 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                                           f"slip (median with inter-quartile band, mean dotted; seed {seeds[0]})")
         log(f"figure: {figure}")
     return out
+
+
+def _timing_rows(detector: str, seed: int, sets, profile: Profile, task: str, modality: str, cases: dict,
+                 rollouts: dict, base: dict, within: int) -> tuple[list[dict], dict]:
+    """One (detector, seed): its fitted, calibrated detector scores each case's rollouts. Returns the
+    result rows and the figure panels of each case."""
+    from fgbench.protocols.detection import calibrated_detector, checked_scores
+
+    fitted = calibrated_detector(detector, seed, sets, profile, task, modality)
+    det, tau = fitted.detector, fitted.threshold
+    rows, panels = [], {}
+    for case, d in cases.items():
+        rs = rollouts[case]
+        scores = [checked_scores(detector, "score", r, det.score(r)) for r in rs]
+        success = np.array([r.success for r in rs])
+        onsets = np.array([r.disturbance_start for r in rs])
+        end = onsets + d.duration if case == "slip" else None
+        cb = {**base, "case": case, "disturbance": d.name}
+        rows.append({**cb, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason})
+        rows += [{**cb, **r} for r in case_rows(case, scores, success, onsets, tau.value, end, within, tau.reason)]
+        panels[case] = {"scores": scores, "success": success, "onset": int(np.median(onsets)),
+                        "end": None if end is None else int(np.median(end)), "tau": tau.value,
+                        "label": f"{case} ({d.name} at step {d.start})"}
+    return rows, panels
 
 
 def summary(path: Path, task: str, modality: str):
