@@ -399,6 +399,7 @@ def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> 
                 path = _guard(run_ablation, t, mod, prof, seeds=list(range(prof.ablation_seeds)), workers=workers,
                               force=force, log=log)
             log(f"ablation {t}/{mod} -> {path}")
+            failed += _errors_in(path, "ablation", t, mod, ["failguard"], list(range(prof.ablation_seeds)))
         board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
         log(f"leaderboard -> {board}")
     _exit_if_errors(failed)
@@ -514,6 +515,8 @@ def ablate(
     table = df.groupby(["ablation", "metric"])["value"].agg(["mean", "std"]).unstack("metric")
     console.print(f"[bold]{task} / {modality}[/] FailGuard ablations (pooled; mean, std over seeds)  -> {path}")
     console.print(table.round(3).to_string(), highlight=False)
+    _exit_if_errors(_errors_in(path, "ablation", task, modality, ["failguard"],
+                               list(range(seeds if seeds is not None else prof.detector_seeds))))
 
 
 cache_app = typer.Typer(help="Inspect or prune the artifact cache (FGBENCH_CACHE, default .fgbench_cache).",

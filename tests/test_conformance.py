@@ -179,3 +179,14 @@ def test_synthetic_rollouts_have_every_input_and_failures_that_jump():
     assert sorted(rs[0].obs) == ["object", "robot0_eef_pos"] and rs[0].action_dim == 2 and rs[0].hidden_dim == 4
     jump = rs[0].features[5:].mean() - rs[0].features[:5].mean()
     assert jump > 2.0 and rs[0].frames[6, 0, 0].min() == 250 and rs[1].frames[6, 0, 0].max() < 250
+
+
+def test_rollout_facts_are_typed_fields_and_meta_cannot_shadow_them():
+    r = Rollout(features=np.zeros((5, 6)), success=True, action_dim=2, condition="in_domain+displace_object",
+                disturbance_start=3, seed=7, meta={"task": "lift"})
+    assert (r.hidden_dim, r.condition, r.disturbance_start, r.seed) == (4, "in_domain+displace_object", 3, 7)
+    with pytest.raises(ValueError, match=r"\['condition', 'seed'\] are Rollout fields, not meta keys: pass "
+                                         r"condition=\.\.\., seed=\.\.\."):
+        Rollout(features=np.zeros((5, 6)), success=True, meta={"seed": 7, "condition": "in_domain"})
+    with pytest.raises(ValueError, match="action_dim 9 does not fit 6-d features"):
+        Rollout(features=np.zeros((5, 6)), success=True, action_dim=9)

@@ -123,3 +123,15 @@ def test_the_leaderboard_lists_an_error_as_not_scored():
     ]))
     assert cell.keys() == ["knn"]
     assert cell.not_run() == {"fit_raises": "error: RuntimeError: my fit is broken"}
+
+
+def test_errors_are_read_once_per_evaluation_from_any_protocol_s_table(tmp_path):
+    row = {"task": "lift", "modality": "low_dim", "detector": "failguard", "pool": "all", "metric": "error",
+           "value": float("nan"), "reason": "RuntimeError: boom"}
+    timing = tmp_path / "timing.csv"  # one error row per case of the same evaluation
+    pd.DataFrame([{**row, "seed": s, "case": c} for s in (0, 1) for c in ("shift", "slip")]).to_csv(timing, index=False)
+    assert detection.errors(timing, "lift", "low_dim", ["failguard"], seeds=[1]) == [("failguard", 1, "RuntimeError: boom")]
+    ablation = tmp_path / "ablation.csv"
+    pd.DataFrame([{**row, "seed": 0, "ablation": a} for a in ("full", "no_bce")]).to_csv(ablation, index=False)
+    assert [e[0] for e in detection.errors(ablation, "lift", "low_dim", ["failguard"])] == ["failguard (full)",
+                                                                                            "failguard (no_bce)"]

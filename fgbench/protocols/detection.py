@@ -468,14 +468,16 @@ def run_detection(task: str, modality: str, detectors: list[str], profile: Profi
 def errors(path: Path, task: str, modality: str, detectors: list[str],
            seeds: list[int] | None = None) -> list[tuple[str, int, str]]:
     """(detector, seed, message) of each evaluation of `detectors` (and `seeds`, None: any) in the
-    cell whose row in the table at `path` (any protocol's results) is an `error`, once each."""
+    cell whose row in the table at `path` (any protocol's results) is an `error`, once each; in the
+    ablation table the detector is named with its ablation, `failguard (no_bce)`."""
     import pandas as pd
 
     df = pd.read_csv(path)
     df = df[(df.task == task) & (df.modality == modality) & df.detector.isin(detectors) & (df.metric == ERROR_METRIC)]
     if seeds is not None:
         df = df[df.seed.isin(seeds)]
-    return list(dict.fromkeys((r.detector, int(r.seed), str(r.reason)) for r in df.itertuples()))
+    named = df.detector + (" (" + df.ablation.astype(str) + ")" if "ablation" in df.columns else "")
+    return list(dict.fromkeys((name, int(r.seed), str(r.reason)) for name, r in zip(named, df.itertuples())))
 
 
 def summary(path: Path, task: str, modality: str, detectors: list[str], pool: str = "pooled") -> list[dict]:
