@@ -132,6 +132,7 @@ class FastStep:
         sim.step2()
         env._update_observables()
         goals = [_world_goal(arm.controller) for arm in self._arms]
+        clock = _ObservableClock.of(env)
         for _ in range(self._substeps - 1):
             mujoco.mj_step1(m, d)
             mujoco.mj_fullM(m, self._mass, d.qM)
@@ -143,10 +144,69 @@ class FastStep:
                              c.initial_joint, c.uncoupling, NULLSPACE_KP, arm.actuators, arm.ctrl_low,
                              arm.ctrl_high, d.ctrl)
             mujoco.mj_step2(m, d)
-            env._update_observables()
+            if clock is None:
+                env._update_observables()
+            else:
+                clock.tick()
+        if clock is not None:
+            clock.settle()
         env.cur_time += env.control_timestep
         reward, done, info = env._post_action(action)
         return env._get_observations(), reward, done, info
+
+
+class _ObservableClock:
+    """robosuite's `_update_observables()` of each substep, called only where it does something.
+
+    Every substep robosuite adds the model timestep to each observable's clock, samples its sensor
+    when the clock says so and restarts the clock once per sampling period: in our tasks a sensor
+    is read once per control step, but the Python loop over every observable runs 25 times. When
+    all enabled observables keep one clock (same period, same time, same flag, no delay), this runs
+    that clock here on one float, with robosuite's own arithmetic, and calls robosuite's update only
+    on the substeps where it samples or restarts, after writing the clock back into every
+    observable; `settle()` writes it back at the end of the control step. The observables then hold
+    exactly the state, and the values, that calling update on every substep leaves."""
+
+    def __init__(self, env, observables: list):
+        self.env, self.observables = env, observables
+        first = observables[0]
+        self.dt = env.model_timestep
+        self.period = first._sampling_timestep
+        self.time, self.sampled = first._time_since_last_sample, first._sampled
+        self.written = True  # every observable holds self.time
+
+    @classmethod
+    def of(cls, env) -> "_ObservableClock | None":
+        """The shared clock of env's enabled observables, or None when they do not share one."""
+        from robosuite.utils.observables import NO_DELAY
+
+        observables = [o for o in env._observables.values() if o._enabled]
+        if not observables:
+            return None
+        first = observables[0]
+        shared = (first._sampling_timestep, first._time_since_last_sample, first._sampled)
+        for o in observables:
+            if ((o._sampling_timestep, o._time_since_last_sample, o._sampled) != shared or o._delayer is not NO_DELAY
+                    or o._current_delay != 0.0):
+                return None
+        return cls(env, observables)
+
+    def tick(self) -> None:
+        """One substep's `_update_observables()`."""
+        ahead = self.time + self.dt  # what Observable.update adds first
+        if (not self.sampled and self.period >= ahead) or ahead >= self.period:
+            self.settle()
+            self.env._update_observables()  # samples and/or restarts: robosuite's code does it
+            first = self.observables[0]
+            self.time, self.sampled = first._time_since_last_sample, first._sampled
+        else:
+            self.time, self.written = ahead, False
+
+    def settle(self) -> None:
+        if not self.written:
+            for o in self.observables:
+                o._time_since_last_sample = self.time
+            self.written = True
 
 
 def _world_goal(controller) -> tuple[np.ndarray, np.ndarray]:
@@ -164,21 +224,35 @@ def _osc_torques(jacp, jacr, dofs, qpos_index, full_mass, qpos, qvel, qfrc_bias,
                  ctrl):
     """One substep of robosuite's OSC for one arm (OperationalSpaceController.run_controller with
     opspace_matrices and nullspace_torques), its torques clipped to the actuators' ctrlrange and
-    written into `ctrl`. `site_mat` is the grip site's row-major 3x3 orientation."""
+    written into `ctrl`. `site_mat` is the grip site's row-major 3x3 orientation. The products are
+    loops (`_mul`): at these sizes a BLAS call costs more than the arithmetic."""
     n = dofs.shape[0]
     j_full = np.empty((6, n))
-    j_pos, j_ori = np.empty((3, n)), np.empty((3, n))  # the rows of j_full, contiguous for BLAS
     for k in range(n):
         for r in range(3):
-            j_pos[r, k] = j_full[r, k] = jacp[r, dofs[k]]
-            j_ori[r, k] = j_full[3 + r, k] = jacr[r, dofs[k]]
+            j_full[r, k] = jacp[r, dofs[k]]
+            j_full[3 + r, k] = jacr[r, dofs[k]]
+    j_pos, j_ori = j_full[:3], j_full[3:]
     j_full_t = np.ascontiguousarray(j_full.T)
     mass = np.empty((n, n))
     for a in range(n):
         for b in range(n):
             mass[a, b] = full_mass[dofs[a], dofs[b]]
-    pos_vel = jacp @ qvel  # the site's velocity, as robosuite's get_site_xvelp computes it
-    ori_vel = jacr @ qvel
+    joint_vel = np.empty(n)
+    joint_pos = np.empty(n)
+    bias = np.empty(n)
+    for k in range(n):
+        joint_vel[k] = qvel[dofs[k]]
+        joint_pos[k] = qpos[qpos_index[k]]
+        bias[k] = qfrc_bias[dofs[k]]
+    # the site's velocity, as robosuite's get_site_xvelp computes it (the other joints' columns
+    # are zero on a fixed-base arm's site Jacobian, but summed all the same)
+    pos_vel = np.zeros(3)
+    ori_vel = np.zeros(3)
+    for r in range(3):
+        for k in range(qvel.shape[0]):
+            pos_vel[r] += jacp[r, k] * qvel[k]
+            ori_vel[r] += jacr[r, k] * qvel[k]
     current = site_mat.reshape((3, 3))
     ori_error = 0.5 * (np.cross(current[:, 0], goal_ori[:, 0]) + np.cross(current[:, 1], goal_ori[:, 1])
                        + np.cross(current[:, 2], goal_ori[:, 2]))
@@ -189,25 +263,41 @@ def _osc_torques(jacp, jacr, dofs, qpos_index, full_mass, qpos, qvel, qfrc_bias,
     mass_inv = np.ascontiguousarray(np.linalg.inv(mass))
     lambda_full = _spd_pinv(j_full @ mass_inv @ j_full_t)
     if uncouple:
-        wrench = np.concatenate((_spd_pinv(j_pos @ mass_inv @ np.ascontiguousarray(j_pos.T)) @ force,
-                                 _spd_pinv(j_ori @ mass_inv @ np.ascontiguousarray(j_ori.T)) @ torque))
+        lambda_pos = _spd_pinv(np.ascontiguousarray(j_pos) @ mass_inv @ np.ascontiguousarray(j_full_t[:, :3]))
+        lambda_ori = _spd_pinv(np.ascontiguousarray(j_ori) @ mass_inv @ np.ascontiguousarray(j_full_t[:, 3:]))
+        wrench = np.concatenate((_mul_vec(lambda_pos, force), _mul_vec(lambda_ori, torque)))
     else:
-        wrench = lambda_full @ np.concatenate((force, torque))
-    joint_vel = np.empty(n)
-    joint_pos = np.empty(n)
-    bias = np.empty(n)
-    for k in range(n):
-        joint_vel[k] = qvel[dofs[k]]
-        joint_pos[k] = qpos[qpos_index[k]]
-        bias[k] = qfrc_bias[dofs[k]]
-    torques = j_full_t @ wrench + bias
+        wrench = _mul_vec(lambda_full, np.concatenate((force, torque)))
+    torques = _mul_vec(j_full_t, wrench) + bias
     j_bar = mass_inv @ j_full_t @ lambda_full
     nullspace = np.eye(n) - j_bar @ j_full
-    pose_torques = mass @ (nullspace_kp * (initial_joint - joint_pos) - np.sqrt(nullspace_kp) * 2 * joint_vel)
-    torques += np.ascontiguousarray(nullspace.T) @ pose_torques
+    pose_torques = _mul_vec(mass, nullspace_kp * (initial_joint - joint_pos) - np.sqrt(nullspace_kp) * 2 * joint_vel)
+    torques += _mul_vec(np.ascontiguousarray(nullspace.T), pose_torques)
     for k in range(n):
         ctrl[actuators[k]] = min(max(torques[k], ctrl_low[k]), ctrl_high[k])
     return torques
+
+
+@numba.njit(cache=True)
+def _mul(a, b):
+    """a @ b for small matrices."""
+    out = np.zeros((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            aik = a[i, k]
+            for j in range(b.shape[1]):
+                out[i, j] += aik * b[k, j]
+    return out
+
+
+@numba.njit(cache=True)
+def _mul_vec(a, x):
+    """a @ x for a small matrix and a vector."""
+    out = np.zeros(a.shape[0])
+    for i in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            out[i] += a[i, k] * x[k]
+    return out
 
 
 # Below this ratio of its smallest to largest Cholesky pivot a matrix goes to np.linalg.pinv, the
