@@ -159,7 +159,7 @@ def test_reset(benchmark, task):
 
     n = size(5, 3)
     with TaskEnv(EnvConfig(task)) as hard, TaskEnv(EnvConfig(task)) as soft:
-        soft.env.hard_reset = False
+        hard.soft_resets = False
         seeds = iter(range(10**6))
         start = time.perf_counter()
         for _ in range(n):
@@ -168,9 +168,11 @@ def test_reset(benchmark, task):
         benchmark.pedantic(lambda: hard.reset(next(seeds)), rounds=n, iterations=1, warmup_rounds=1)
     set_figure(benchmark, id=f"rollout/{task}/reset_hard", group="throughput", kind="time", unit="ms",
                baseline=f"rollout/{task}/reset_soft",
-               figure=f"{task} TaskEnv.reset (robosuite hard_reset=True: model rebuilt from XML every episode)",
+               figure=f"{task} hard reset (robosuite hard_reset=True: model rebuilt from XML every episode)",
                figures=[dict(id=f"rollout/{task}/reset_soft", group="throughput", kind="time", unit="ms",
-                             value=soft_s * 1e3, figure=f"{task} reset of the same env with hard_reset=False")])
+                             value=soft_s * 1e3,
+                             figure=f"{task} TaskEnv.reset (soft where exact; here "
+                                    f"{'soft' if soft.reset_reason is None else 'hard: a model per seed'})")])
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -107,6 +107,12 @@ def apply_material(model, change: MaterialChange) -> None:
 _VARIANT_CLASSES: dict[tuple, type] = {}
 
 
+def _random_states(env) -> tuple:
+    """The states of the generators robosuite draws from: the env's rng and numpy's global one."""
+    _, keys, pos, *_ = np.random.get_state()
+    return repr(env.rng.bit_generator.state), keys.tobytes(), pos
+
+
 def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
     """A subclass of robosuite's `env_name` that applies `variant` whenever the model is (re)built.
 
@@ -124,17 +130,21 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
     base = REGISTERED_ENVS[env_name]
 
     def _load_model(self):
+        # Whether building the model draws random numbers (lift's cube size comes from self.rng):
+        # then each seed has its own model and only a hard reset, which rebuilds it, reproduces it.
+        before = _random_states(self)
         base._load_model(self)
+        self.fgbench_model_is_random = _random_states(self) != before
         for change in variant.materials:
             apply_material(self.model, change)
         for change in variant.placements:
             apply_placement(self.placement_initializer, change)
-        # Samplers keep the rng they were built with; point them all at the env's current one so a
-        # reset seeded through `self.rng` fixes object placement too.
-        for sampler in _iter_samplers(self.placement_initializer):
-            sampler.rng = self.rng
 
     def _reset_internal(self):
+        # Samplers keep the rng they were built with; point them all at the env's current one so a
+        # reset seeded through `self.rng` fixes object placement too, after a soft reset as well.
+        for sampler in _iter_samplers(self.placement_initializer):
+            sampler.rng = self.rng
         base._reset_internal(self)  # robosuite creates the offscreen render context here, not earlier
         ctx = getattr(self.sim, "_render_context_offscreen", None)
         if fast_render and ctx is not None:
@@ -236,6 +246,7 @@ class TaskEnv:
         self._fast = self._fast_step(config.sim)
         self.seed: int | None = None
         self._last_obs: dict | None = None
+        self.soft_resets = True  # where exact (reset_reason); False: every reset hard, as robosuite's own
 
     def _fast_step(self, sim: str):
         """The compiled control step if `sim` asks for it and this environment allows it; None
@@ -264,11 +275,29 @@ class TaskEnv:
 
     # -- episode control -------------------------------------------------------------------------
     def reset(self, seed: int) -> dict[str, np.ndarray]:
-        """Start an episode whose initial state depends only on `seed` (robot noise, object placement)."""
+        """Start an episode whose initial state depends only on `seed` (robot noise, object placement).
+
+        A soft reset (the same model, its state reset and drawn anew) where it gives exactly the
+        state a hard one would (tests/test_envs.py): when building the model draws no random
+        numbers. Otherwise robosuite's hard reset, which rebuilds the model (`reset_reason`)."""
         self.seed = int(seed)
         self.env.rng = np.random.default_rng(self.seed)
-        raw = self.env.reset()
+        self.env.hard_reset = self.reset_reason is not None
+        try:
+            raw = self.env.reset()
+        finally:
+            self.env.hard_reset = True
         return self._observe(raw)
+
+    @property
+    def reset_reason(self) -> str | None:
+        """Why this environment's resets are hard (None: they are soft, and exact)."""
+        if not self.soft_resets:
+            return "soft resets are turned off for this environment"
+        if getattr(self.env, "fgbench_model_is_random", True):
+            return (f"building {self.env_name}'s model draws random numbers (e.g. an object's size), so each "
+                    "seed has its own model and only a hard reset rebuilds it")
+        return None
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool]:
         """Apply one action; returns (observation, reward, success)."""

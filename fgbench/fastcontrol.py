@@ -76,13 +76,18 @@ class _Arm:
 class FastStep:
     """`env.step(action)` of a robosuite environment that `unsupported_reason` accepts, with the
     substeps after the policy substep computed by `_osc_torques`. Handles are taken again after
-    each hard reset (which rebuilds the sim and every controller)."""
+    each reset (a hard one rebuilds the sim, every one the controllers)."""
 
     def __init__(self, env):
         self.env = env
-        self._sim = None
+        self._bound_to: tuple = ()
         self._arms: list[_Arm] = []
         self._mass = np.zeros((0, 0))
+
+    def _binding(self) -> tuple:
+        """What the handles belong to: the sim (a hard reset replaces it) and each robot's
+        composite controller (every reset, soft ones too, builds new controllers)."""
+        return (self.env.sim, *(robot.composite_controller for robot in self.env.robots))
 
     def _bind(self) -> None:
         env = self.env
@@ -102,7 +107,7 @@ class FastStep:
                 self._check_fixed_base(sim, c)
         self._mass = np.zeros((m.nv, m.nv))
         self._substeps = int(env.control_timestep / env.model_timestep)
-        self._sim = sim
+        self._bound_to = self._binding()
 
     @staticmethod
     def _check_fixed_base(sim, controller) -> None:
@@ -121,7 +126,8 @@ class FastStep:
         env = self.env
         if env.done:
             raise ValueError("executing action in terminated episode")
-        if env.sim is not self._sim:
+        binding = self._binding()
+        if len(binding) != len(self._bound_to) or any(a is not b for a, b in zip(binding, self._bound_to)):
             self._bind()
         env.timestep += 1
         sim = env.sim

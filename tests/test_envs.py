@@ -114,6 +114,55 @@ def test_seeded_episode_replays_identically():
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
+@pytest.mark.parametrize("task, variant, sim", [("can", "in_domain", "reference"), ("square", "ood_position", "fast"),
+                                                ("tool_hang", "in_domain", "fast")])
+def test_soft_resets_give_the_hard_reset_s_state_and_episode_bit_for_bit(task, variant, sim):
+    """A soft reset from the middle of another episode: the seeded initial state a hard reset gives,
+    and the same 20 steps after it, to the last bit, on either control-step path."""
+    from fgbench.envs import EnvConfig, TaskEnv
+
+    actions = np.random.default_rng(1).uniform(-0.5, 0.5, size=(20, 7))
+    with TaskEnv(EnvConfig(task, variant, sim=sim)) as soft, TaskEnv(EnvConfig(task, variant, sim=sim)) as hard:
+        hard.soft_resets = False
+        assert soft.reset_reason is None and "turned off" in hard.reset_reason
+        soft.reset(3)
+        for a in actions[:7]:
+            soft.step(a)
+        for seed in (4, 5):
+            states = []
+            for env in (soft, hard):
+                env.reset(seed)
+                first = env.get_state()
+                for a in actions:
+                    env.step(a)
+                states.append((first, env.get_state(), env.env.timestep, env.is_success()))
+            np.testing.assert_array_equal(states[0][0], states[1][0])
+            np.testing.assert_array_equal(states[0][1], states[1][1])
+            assert states[0][2:] == states[1][2:]
+
+
+def test_a_task_whose_model_is_drawn_per_seed_resets_hard_with_the_reason():
+    """Lift draws its cube's size from the env's rng when it builds the model: a soft reset would
+    keep the last episode's cube, so every reset is hard, and says why."""
+    with make_env("lift", "in_domain") as env:
+        env.reset(0)
+        assert "Lift's model draws random numbers" in env.reset_reason
+        sim = env.env.sim
+        env.reset(1)
+        assert env.env.sim is not sim  # rebuilt
+
+
+def test_soft_reset_frames_equal_hard_reset_frames():
+    from fgbench.envs import EnvConfig, TaskEnv
+
+    with TaskEnv(EnvConfig("can", modality="image")) as soft, TaskEnv(EnvConfig("can", modality="image")) as hard:
+        hard.soft_resets = False
+        soft.reset(8)
+        frames = [env.reset(9)["agentview_image"] for env in (soft, hard)]
+        assert soft.reset_reason is None
+    np.testing.assert_array_equal(frames[0], frames[1])
+
+
 def _matching_samplers(env, pattern):
     from fgbench.envs import _iter_samplers
 
