@@ -138,7 +138,6 @@ class FastStep:
         sim.step2()
         env._update_observables()
         goals = [_world_goal(arm.controller) for arm in self._arms]
-        clock = _ObservableClock.of(env)
         for _ in range(self._substeps - 1):
             mujoco.mj_step1(m, d)
             mujoco.mj_fullM(m, self._mass, d.qM)
@@ -150,69 +149,10 @@ class FastStep:
                              c.initial_joint, c.uncoupling, NULLSPACE_KP, arm.actuators, arm.ctrl_low,
                              arm.ctrl_high, d.ctrl)
             mujoco.mj_step2(m, d)
-            if clock is None:
-                env._update_observables()
-            else:
-                clock.tick()
-        if clock is not None:
-            clock.settle()
+            env._update_observables()
         env.cur_time += env.control_timestep
         reward, done, info = env._post_action(action)
         return env._get_observations(), reward, done, info
-
-
-class _ObservableClock:
-    """robosuite's `_update_observables()` of each substep, called only where it does something.
-
-    Every substep robosuite adds the model timestep to each observable's clock, samples its sensor
-    when the clock says so and restarts the clock once per sampling period: in our tasks a sensor
-    is read once per control step, but the Python loop over every observable runs 25 times. When
-    all enabled observables keep one clock (same period, same time, same flag, no delay), this runs
-    that clock here on one float, with robosuite's own arithmetic, and calls robosuite's update only
-    on the substeps where it samples or restarts, after writing the clock back into every
-    observable; `settle()` writes it back at the end of the control step. The observables then hold
-    exactly the state, and the values, that calling update on every substep leaves."""
-
-    def __init__(self, env, observables: list):
-        self.env, self.observables = env, observables
-        first = observables[0]
-        self.dt = env.model_timestep
-        self.period = first._sampling_timestep
-        self.time, self.sampled = first._time_since_last_sample, first._sampled
-        self.written = True  # every observable holds self.time
-
-    @classmethod
-    def of(cls, env) -> "_ObservableClock | None":
-        """The shared clock of env's enabled observables, or None when they do not share one."""
-        from robosuite.utils.observables import NO_DELAY
-
-        observables = [o for o in env._observables.values() if o._enabled]
-        if not observables:
-            return None
-        first = observables[0]
-        shared = (first._sampling_timestep, first._time_since_last_sample, first._sampled)
-        for o in observables:
-            if ((o._sampling_timestep, o._time_since_last_sample, o._sampled) != shared or o._delayer is not NO_DELAY
-                    or o._current_delay != 0.0):
-                return None
-        return cls(env, observables)
-
-    def tick(self) -> None:
-        """One substep's `_update_observables()`."""
-        ahead = self.time + self.dt  # what Observable.update adds first
-        if (not self.sampled and self.period >= ahead) or ahead >= self.period:
-            self.settle()
-            self.env._update_observables()  # samples and/or restarts: robosuite's code does it
-            first = self.observables[0]
-            self.time, self.sampled = first._time_since_last_sample, first._sampled
-        else:
-            self.time, self.written = ahead, False
-
-    def settle(self) -> None:
-        if not self.written:
-            for o in self.observables:
-                o._time_since_last_sample = self.time
-            self.written = True
 
 
 def _world_goal(controller) -> tuple[np.ndarray, np.ndarray]:

@@ -64,23 +64,6 @@ def _clocks(env) -> dict:
     return {name: (o._time_since_last_sample, o._sampled, o._current_delay) for name, o in env._observables.items()}
 
 
-def test_observables_keep_robosuite_s_clocks_and_values_when_their_clocks_differ():
-    """The shared clock only applies when every enabled observable keeps the same one; a task whose
-    observables sample at other rates (or are off) steps them substep by substep, as robosuite."""
-    reference, fast = TaskEnv(EnvConfig("lift", sim="reference")), TaskEnv(EnvConfig("lift", sim="fast"))
-    for env in (reference, fast):
-        env.reset(3)
-        env.env.modify_observable("robot0_eef_pos", "sampling_rate", 100)  # twice per control step
-        env.env.modify_observable("robot0_joint_vel", "enabled", False)
-    from fgbench.fastcontrol import _ObservableClock
-
-    assert _ObservableClock.of(fast.env) is None
-    for a in np.random.default_rng(5).uniform(-0.5, 0.5, (10, reference.action_dim)):
-        (obs_r, _, _), (obs_f, _, _) = reference.step(a), fast.step(a)
-        assert _clocks(fast.env) == _clocks(reference.env)
-        np.testing.assert_allclose(obs_f["robot0_eef_pos"], obs_r["robot0_eef_pos"], rtol=0, atol=1e-9)
-
-
 @pytest.mark.parametrize("task", TASKS)
 def test_a_replay_follows_the_reference_path(task):
     """50 steps of one action sequence from one seeded state: the same joint positions (1e-6),
@@ -89,9 +72,6 @@ def test_a_replay_follows_the_reference_path(task):
     assert reference.sim_path == "reference" and fast.sim_path == "fast"
     actions = np.random.default_rng(2).uniform(-0.5, 0.5, (50, reference.action_dim))
     obs_r, obs_f = reference.reset(4), fast.reset(4)
-    from fgbench.fastcontrol import _ObservableClock
-
-    assert _ObservableClock.of(fast.env) is not None  # the shared-clock path is the one replayed here
     for a in actions:
         (obs_r, reward_r, success_r), (obs_f, reward_f, success_f) = reference.step(a), fast.step(a)
         np.testing.assert_allclose(fast.env.sim.data.qpos, reference.env.sim.data.qpos, rtol=0, atol=1e-6)
