@@ -8,11 +8,12 @@
                                  rollout figure (which is compared with it)
     rollout/<task>/mj_step       raw mujoco.mj_step of the same model, control_timestep/timestep
                                  substeps per control step from the same states: the physics limit
-    rollout/<task>/reset_*       TaskEnv.reset: robosuite's hard reset (fgbench's setting: the model is
-                                 rebuilt from XML on every episode) against a soft reset of the same env
+    rollout/<task>/reset_*       robosuite's hard reset (the model rebuilt from XML) against
+                                 TaskEnv.reset (soft where that is exact: can; lift's is hard too)
     rollout/lift/workers_{1,2}   the same rollouts through fgbench.parallel.run_parallel with 1 worker
-                                 (in this process) and 2 worker processes (spawned per call, as
-                                 `collect` does): scaling efficiency = throughput(2) / (2 x throughput(1))
+                                 (in this process) and 2 worker processes (fgbench's persistent pool,
+                                 as `collect` uses it; its start-up is the separate worker_startup):
+                                 scaling efficiency = throughput(2) / (2 x throughput(1))
 
 Lift uses the smoke profile's trained policy; can (full runs only) an untrained policy of the
 same architecture: the same compute per step, but its trajectories are not a trained policy's.
@@ -191,7 +192,9 @@ def test_parallel_rollouts(benchmark, workers, setups):
         walls.append(time.perf_counter() - start)
 
     with measure_memory(benchmark.extra_info):
-        benchmark.pedantic(run, rounds=PARALLEL_ROUNDS, iterations=1)
+        # the first round starts the (persistent) pool's workers: kept out of the throughput, reported
+        # as start-up below
+        benchmark.pedantic(run, rounds=PARALLEL_ROUNDS, iterations=1, warmup_rounds=1)
     eps = [ep for ep, _ in results["out"]]
     steps = sum(len(ep.actions) for ep in eps)
     in_episode = steps / sum(ep.attrs["seconds"] for ep in eps)  # per worker, without start-up
@@ -203,14 +206,13 @@ def test_parallel_rollouts(benchmark, workers, setups):
     figures = [per_worker]
     if workers == 2:
         info.update(baseline="rollout/lift/workers_1", baseline_scale=2.0,
-                    notes=[note, "ratio = scaling efficiency; includes spawning the workers (imports, env build)"])
+                    notes=[note, "ratio = scaling efficiency of a started pool (start-up: worker_startup)"])
         per_worker.update(baseline="rollout/lift/workers_1_per_worker",
                           notes=["ratio < 1: the two workers slow each other down (2 cores, shared caches, other load)"])
-        wall = walls[-1]  # the round whose episodes these are
         figures.append(dict(id="rollout/lift/worker_startup", group="throughput", kind="time", unit="s",
-                            value=max(0.0, wall - sum(ep.attrs["seconds"] for ep in eps) / workers),
-                            figure="start-up of a 2-worker pool (wall time not spent inside episodes)",
-                            notes=["approximate: wall - episode seconds / 2 (spawn, imports, policy load, env build)"]))
+                            value=max(0.0, walls[0] - min(walls[1:])),
+                            figure="start-up of a 2-worker pool (first round's wall time over a started pool's)",
+                            notes=["spawn, imports, policy load, env build"]))
     else:
         info["notes"] = [note, "in this process, env already built"]
     set_figure(benchmark, figures=figures, **info)
