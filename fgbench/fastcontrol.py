@@ -170,8 +170,9 @@ def _osc_torques(jacp, jacr, dofs, qpos_index, full_mass, qpos, qvel, qfrc_bias,
                  ctrl):
     """One substep of robosuite's OSC for one arm (OperationalSpaceController.run_controller with
     opspace_matrices and nullspace_torques), its torques clipped to the actuators' ctrlrange and
-    written into `ctrl`. `site_mat` is the grip site's row-major 3x3 orientation. The products are
-    loops (`_mul`): at these sizes a BLAS call costs more than the arithmetic."""
+    written into `ctrl`. `site_mat` is the grip site's row-major 3x3 orientation. Matrix-vector
+    products are loops (`_mul_vec`: at these sizes a BLAS call costs more than the arithmetic); the
+    matrix products stay BLAS, whose summation order the pseudo-inverses are sensitive to."""
     n = dofs.shape[0]
     j_full = np.empty((6, n))
     for k in range(n):
@@ -222,18 +223,6 @@ def _osc_torques(jacp, jacr, dofs, qpos_index, full_mass, qpos, qvel, qfrc_bias,
     for k in range(n):
         ctrl[actuators[k]] = min(max(torques[k], ctrl_low[k]), ctrl_high[k])
     return torques
-
-
-@numba.njit(cache=True)
-def _mul(a, b):
-    """a @ b for small matrices."""
-    out = np.zeros((a.shape[0], b.shape[1]))
-    for i in range(a.shape[0]):
-        for k in range(a.shape[1]):
-            aik = a[i, k]
-            for j in range(b.shape[1]):
-                out[i, j] += aik * b[k, j]
-    return out
 
 
 @numba.njit(cache=True)

@@ -34,7 +34,6 @@ from fgbench.data import Rollout
 from fgbench.detector import Detector, Traits, get_detector
 from fgbench.errors import FgbenchError
 
-TOLERANCE = 1e-5  # the protocol's: streamed and batch scores agree up to summation order
 CHECKS = ("config", "unfitted", "fit", "finite", "streaming", "causal", "seeded", "pickles")
 
 
@@ -79,18 +78,14 @@ def _altered_from(rollout: Rollout, t: int) -> Rollout:
     return replace(rollout, features=features, obs=obs, frames=frames, success=False)
 
 
-def _first_difference(a: np.ndarray, b: np.ndarray) -> int | None:
-    differ = np.flatnonzero(~np.isclose(a, b, rtol=TOLERANCE, atol=TOLERANCE))
-    return int(differ[0]) if differ.size else None
-
-
 def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int = 24, rollouts: int = 8,
                    **config) -> list[str]:
     """Run the conformance checks on `detector` (a class or a registered name) configured with
     `config`; returns the names of the checks it passed, raises ConformanceError listing those it
     failed. `steps` and `rollouts` size the synthetic sets (smaller for slow image detectors)."""
     from fgbench.parallel import one_torch_thread
-    from fgbench.protocols.detection import DetectorOutputError, check_streaming, checked_scores
+    from fgbench.protocols.detection import (DetectorOutputError, check_streaming, checked_scores,
+                                            first_disagreement)
 
     cls = get_detector(detector) if isinstance(detector, str) else detector
     name = cls.name or cls.__name__
@@ -151,7 +146,7 @@ def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int 
             failed["finite"] = str(exc)
             return _report(name, failed)
 
-        if unfitted is not None and _first_difference(unfitted[0], batch[0]) is not None:
+        if unfitted is not None and first_disagreement(unfitted[0], batch[0]) is not None:
             failed["unfitted"] = ("score() before fit() returned scores other than after fit(); raise an "
                                   "FgbenchError that says to call fit() first")
         for rollout, scores in zip(evaluation, batch):
@@ -161,14 +156,14 @@ def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int 
                 failed.setdefault("streaming", str(exc))
             for t in (len(rollout) // 3, 2 * len(rollout) // 3):
                 later = np.asarray(det.score(_altered_from(rollout, t)), dtype=np.float64)
-                moved = _first_difference(later[:t], scores[:t])
+                moved = first_disagreement(later[:t], scores[:t])
                 if moved is not None and "causal" not in failed:
                     failed["causal"] = (f"changing steps {t}.. of a {len(rollout)}-step rollout changed the score of "
                                         f"step {moved} from {scores[moved]!r} to {later[moved]!r}; a step's score "
                                         "may depend only on the steps up to it")
         again = scores_of(fitted())
         for i, (a, b) in enumerate(zip(batch, again)):
-            t = _first_difference(a, b)
+            t = first_disagreement(a, b)
             if t is not None:
                 failed["seeded"] = (f"two fits with seed {seed} scored step {t} of rollout {i} {a[t]!r} and {b[t]!r}; "
                                     "derive every random draw from self.seed (np.random.default_rng(self.seed), "
@@ -177,7 +172,7 @@ def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int 
         try:
             reloaded = pickle.loads(pickle.dumps(det))
             for i, (a, b) in enumerate(zip(batch, scores_of(reloaded))):
-                t = _first_difference(a, b)
+                t = first_disagreement(a, b)
                 if t is not None:
                     failed["pickles"] = (f"after pickling, step {t} of rollout {i} scored {b[t]!r} instead of "
                                          f"{a[t]!r}; keep everything score() needs in picklable attributes")

@@ -135,3 +135,13 @@ def test_errors_are_read_once_per_evaluation_from_any_protocol_s_table(tmp_path)
     pd.DataFrame([{**row, "seed": 0, "ablation": a} for a in ("full", "no_bce")]).to_csv(ablation, index=False)
     assert [e[0] for e in detection.errors(ablation, "lift", "low_dim", ["failguard"])] == ["failguard (full)",
                                                                                             "failguard (no_bce)"]
+
+
+def test_streaming_agreement_allows_float32_summation_order_only():
+    """simplenet on square streamed -0.3455689 where its batch gave -0.3455838 (a float32 network,
+    one row against a batch): the same numbers. A real difference is far larger."""
+    batch = np.array([-0.34558379650115967, 2.0, 0.5])
+    assert detection.first_disagreement(np.array([-0.34556886553764343, 2.0, 0.5]), batch) is None
+    assert detection.first_disagreement(np.array([-0.34558379650115967, 2.0, 0.502]), batch) == 2
+    big = batch * 1e4  # the tolerance scales with the rollout's largest score
+    assert detection.first_disagreement(big + 0.5, big) is None and detection.first_disagreement(big + 5, big) == 0

@@ -203,7 +203,18 @@ class DetectorOutputError(FgbenchError):
     rollout, the step and the fix."""
 
 
-STREAM_RTOL = 1e-5  # streamed and batch scores of one rollout: the same floats, up to summation order
+# Streamed and batch scores of one rollout are the same numbers up to summation order: in float32
+# networks that is ~1e-5 of the activations' scale (measured: simplenet on square differed by
+# 1.5e-5 on scores of -0.35), so agreement is to 1e-4 of the rollout's largest score (at least 1).
+STREAM_TOLERANCE = 1e-4
+
+
+def first_disagreement(streamed: np.ndarray, batch: np.ndarray) -> int | None:
+    """The first step whose two scores differ beyond STREAM_TOLERANCE, or None."""
+    scale = max(1.0, float(np.max(np.abs(batch), initial=0.0)))
+    differ = np.flatnonzero(~np.isclose(streamed, batch, rtol=0.0, atol=STREAM_TOLERANCE * scale))
+    return int(differ[0]) if differ.size else None
+
 ERROR_METRIC = "error"  # the metric of the one row that stands for an evaluation that raised
 
 
@@ -241,9 +252,8 @@ def check_streaming(detector: str, det: Detector, rollout: Rollout, batch: np.nd
         streamed.append(det.step(rollout.frame(t)))
     ms = (time.perf_counter() - start) * 1000 / max(steps, 1)
     streamed = np.asarray(streamed, dtype=np.float64)
-    differ = np.flatnonzero(~np.isclose(streamed, batch[:steps], rtol=STREAM_RTOL, atol=STREAM_RTOL))
-    if differ.size:
-        t = differ[0]
+    t = first_disagreement(streamed, batch[:steps])
+    if t is not None:
         raise DetectorOutputError(
             f"{detector}: step() gave {streamed[t]!r} at step {t} of {_which(rollout)}, score() gave "
             f"{batch[t]!r}; score(rollout) must equal streaming "
