@@ -430,10 +430,14 @@ def build(results: Path, profile: str) -> str:
 
 
 def default_output(profile: str) -> Path:
-    """leaderboard.md at the top of the checkout for the default profile; beside the results otherwise."""
+    """leaderboard.md at the top of the checkout for the default profile's own results/; beside
+    the results otherwise (another profile, or results redirected with FGBENCH_RESULTS, whose
+    leaderboard must not overwrite the committed one)."""
     from fgbench.results import results_dir
 
-    return Path("leaderboard.md") if profile == "default" else results_dir() / profile / "leaderboard.md"
+    if profile == "default" and results_dir() == Path("results"):
+        return Path("leaderboard.md")
+    return results_dir() / profile / "leaderboard.md"
 
 
 def write(results: Path, profile: str, out: Path) -> Path:

@@ -135,3 +135,17 @@ def test_tables_of_one_cell_from_different_fits_are_flagged(tmp_path):
     assert "the lift/low_dim tables used different fits of the same detector" in text
     assert "failguard seed 0: `detection` τ=0.4123, `ablation` τ=0.4123, `timing` τ=0.3977" in text
     assert "knn" not in text.split("different fits")[1].split("\n")[0]
+
+
+def test_redirected_results_never_overwrite_the_committed_leaderboard(monkeypatch, tmp_path):
+    """`FGBENCH_RESULTS=/scratch fgbench run --all` once rewrote the checkout's leaderboard.md from
+    the scratch results; a redirected run's leaderboard goes beside its results."""
+    from pathlib import Path
+
+    from fgbench.leaderboard import default_output
+
+    monkeypatch.delenv("FGBENCH_RESULTS")
+    assert default_output("default") == Path("leaderboard.md")
+    assert default_output("smoke") == Path("results") / "smoke" / "leaderboard.md"
+    monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path))
+    assert default_output("default") == tmp_path / "default" / "leaderboard.md"
