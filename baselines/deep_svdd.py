@@ -63,15 +63,13 @@ class DeepSVDDConfig:
     eps: float = 0.1  # |c_k| < eps is pushed to ±eps (reference code)
     # optimisation: the reference code's MNIST settings (Adam, lr 1e-4, λ 0.5e-6, batch 200,
     # 150 epochs, lr x0.1 at epoch 50; the same for the autoencoder, whose λ is 0.5e-3).
-    # Measured on one CPU thread, 50 trajectories x 200 steps x 70 dims (synthetic): fit 13 s CPU
-    # time one-class, 15 s soft-boundary (23-29 s wall on a machine loaded 4x).
     lr: float = 1e-4
     weight_decay: float = 0.5e-6
     batch_size: int = 200
     epochs: int = 150
     lr_milestone: int = 50  # epoch after which lr drops 10x (0 = never)
-    # autoencoder epochs before c is set (0 = random init). Reference: 150; 50 gave the same AUROCs
-    # on the synthetic check (tests/test_feature_baselines.py's data) at 11 s instead of 19 s.
+    # autoencoder epochs before c is set (0 = random init). Reference: 150; 50 give the same AUROCs
+    # on the synthetic check (tests/test_feature_baselines.py's data) at ~0.6x the fit time.
     pretrain_epochs: int = 50
     pretrain_weight_decay: float = 0.5e-3
     warm_up_epochs: int = 10  # soft-boundary: R stays 0 for these epochs (reference code: 10)

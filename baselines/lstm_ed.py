@@ -25,8 +25,8 @@ Choices where the paper is silent or does not fit a streaming monitor:
     step, so windows roll (a collections.deque in `step`), the first L−1 steps use the shorter
     window so far, and each step's score aggregates the window it ends (mean over points);
   * one Gaussian per position k in the window instead of one for all points: errors grow with the
-    distance k from the encoder's last input (measured on the synthetic check: mean |e| 0.23 at
-    k = 0, 0.31 at k = 9), and per-position Gaussians keep every position's term on one scale;
+    distance k from the encoder's last input, and per-position Gaussians keep every position's
+    term on one scale;
     positions count from the window's end, so short windows share the Gaussians of full ones;
   * training samples windows ending at every step, so the short windows of an episode's start are
     trained on too;
@@ -58,15 +58,13 @@ from fgbench.errors import FgbenchError
 @dataclass(frozen=True)
 class LSTMEDConfig:
     input: str = "features"  # "features" ([h, a]) or "low_dim" (raw observations)
-    # 10 steps = 0.5 s at 20 Hz. Measured on the synthetic check: 10 reconstructs better than 16
-    # (held-out error 5.1 vs 7.2 after 1000 steps) and costs 2x10 LSTM steps per streamed step.
+    # 10 steps = 0.5 s at 20 Hz: it reconstructs the synthetic check better than 16 does, and costs
+    # 2x10 LSTM steps per streamed step.
     window: int = 10
     hidden: int = 64  # LSTM units (the paper tunes them per data set); enough for ~100-d inputs
     layers: int = 1  # single-layer encoder and decoder, as in most of the paper's experiments
-    # optimisation (the paper gives none). Measured on one CPU thread, 50 trajectories x 200 steps
-    # x 70 dims (synthetic): fit 17 s CPU time (33 s wall on a machine loaded 4x); a streamed step
-    # ~2-5 ms.
-    lr: float = 3e-3  # converged faster than 1e-3 (held-out error 4.2 vs 5.2 at 1500 steps)
+    # optimisation (the paper gives none)
+    lr: float = 3e-3  # converges faster than 1e-3 on the synthetic check
     batch_size: int = 64  # windows per step
     steps: int = 1500
     eval_every: int = 100

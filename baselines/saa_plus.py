@@ -50,12 +50,11 @@ Weights (none are on this machine, so the default configuration reports `not_run
         vit_h  sam_vit_h_4b8939.pth  https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth  (2.4 GB)
         vit_l  sam_vit_l_0b3195.pth  https://dl.fbaipublicfiles.com/segment_anything/sam_vit_l_0b3195.pth  (1.2 GB)
         vit_b  sam_vit_b_01ec64.pth  https://dl.fbaipublicfiles.com/segment_anything/sam_vit_b_01ec64.pth  (375 MB)
-    The default is vit_h, SAA+'s choice. This detector needs a GPU at benchmark scale. Measured on
-    this repository's shared 2-core CPU machine (randomly initialised vit_b, one 84 x 84 frame):
-    image encoder 34 s, mask decoder 19 s per 64 grid points, so ~100-130 s per frame with the
-    default 16 x 16 grid (vit_h's encoder is ~4x vit_b's). The decoder cost is the price of
-    grid-point proposals (SAA+ decodes only its few DINO boxes). For a CPU run configure
-    sam_model="vit_b", fewer points_per_side and a stride, and say so next to the numbers.
+    The default is vit_h, SAA+'s choice. This detector needs a GPU at benchmark scale: on a 2-core
+    CPU even vit_b takes about two minutes per frame with the default 16 x 16 grid, most of it in
+    the mask decoder, the price of grid-point proposals (SAA+ decodes only its few DINO boxes;
+    docs/experiments.md). For a CPU run configure sam_model="vit_b", fewer points_per_side and a
+    stride, and say so next to the numbers.
   - CLIP: ViT-L-14-336 'openai' in open_clip's cache under <weights_dir>/open_clip (the same file
     AnomalyCLIP uses); get it with
         python -c "import open_clip; open_clip.create_model_and_transforms('ViT-L-14-336',

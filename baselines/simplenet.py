@@ -29,13 +29,12 @@ kept.
 
 The noise scale: σ = 0.015 is the paper's value for its WideResNet patch features; here it is
 applied in the adapted space of standardised inputs, where it lies far inside the spread of unseen
-successes, and the discriminator learns next to nothing (measured on the synthetic check of 50
-trajectories x 200 steps x 70 dims: held-out loss stays at ~1.0 = chance, trajectory AUROC
-0.59-0.95 against 0.97-1.0 with "auto"). `noise_std="auto"` measures σ on the training successes
-only: the median distance, in the initial adapted space, from a held-out training step to its
-nearest remaining training step, divided by √dim, so that a synthetic anomaly lies about as far
-from its source as an unseen success lies from the training set. Any other σ may be set, but
-tuned only on training or calibration successes, never on test rollouts.
+successes, and the discriminator learns next to nothing (its held-out loss stays at chance).
+`noise_std="auto"` measures σ on the training successes only: the median distance, in the initial
+adapted space, from a held-out training step to its nearest remaining training step, divided by
+√dim, so that a synthetic anomaly lies about as far from its source as an unseen success lies from
+the training set. Any other σ may be set, but tuned only on training or calibration successes,
+never on test rollouts.
 """
 
 from __future__ import annotations
@@ -65,9 +64,7 @@ class SimpleNetConfig:
     noise_std: float | str = 0.015
     th: float = 0.5  # th⁺ = th, th⁻ = −th (paper and reference run script: 0.5)
     dsc_hidden: int = 0  # discriminator width; 0 = the reference rule max(64, ⅔ of the input width)
-    # optimisation (reference: discriminator Adam lr 2e-4, weight decay 1e-5; adaptor AdamW at 0.1x).
-    # Measured on one CPU thread, 50 trajectories x 200 steps x 70 dims (synthetic): fit 10 s CPU
-    # time (18 s wall on a machine loaded 4x).
+    # optimisation (reference: discriminator Adam lr 2e-4, weight decay 1e-5; adaptor AdamW at 0.1x)
     lr: float = 2e-4
     adaptor_lr_factor: float = 0.1
     weight_decay: float = 1e-5

@@ -20,7 +20,7 @@ path and label them with the expert's correction. The default `None` means the t
 Gripper delay, `DemoConfig.gripper_delay` (the same idea for the gripper dim): each change of the
 expert's gripper command reaches the fingers a seeded 0..gripper_delay steps late, while the demo
 records the command on time. A scripted expert closes at one crisp state, so without it each demo
-holds a single "fingers open, at the grasp, close now" step, and BC policies stalled there with
+holds a single "fingers open, at the grasp, close now" step, and BC policies stall there with
 open fingers; the delay adds a few such steps per demo, all labelled with the expert's command.
 """
 

@@ -160,8 +160,7 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
         # renderer; otherwise the old sim and its render context are left to the garbage collector,
         # which may free them while the new context is current, and freeing a render context
         # deletes the GL framebuffers of whichever context is current: every later frame of that
-        # episode was uninitialised memory (measured: the first demo of each worker process, 2 of
-        # 50 lift image demos). Free it now, in its own context.
+        # episode is then uninitialised memory (docs/experiments.md). Free it now, in its own context.
         old = getattr(self, "sim", None)
         if old is not None and getattr(old, "_render_context_offscreen", None) is not None:
             bind_render_context(old)

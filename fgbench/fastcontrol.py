@@ -237,7 +237,7 @@ def _mul_vec(a, x):
 
 # Below this ratio of its smallest to largest Cholesky pivot a matrix goes to np.linalg.pinv, the
 # SVD robosuite takes: on worse-conditioned matrices the two differ by more than 1e-8 N m in torque
-# (1e-3 let 1.7e-8 through on random joint states; docs/experiments.md).
+# (the ratios tried: docs/experiments.md).
 _WELL_CONDITIONED = 5e-2
 
 

@@ -23,11 +23,9 @@ from fgbench.rollout import CollectConfig, collect, episode_seconds, load_rollou
 from fgbench.runlog import stage
 from fgbench.taskspec import get_task
 
-# Training defaults per modality; results/policies.csv has what they reach (low_dim, 50 demos: lift
-# 0.96, can 0.90 in-domain). Image, 50 demos, 3000 steps of batch 64 on the action loss alone: lift
-# 0/50, the arm descended 2-5 cm beside the cube because the conv trunk had not learnt to localise
-# it; can 7/50. With the auxiliary loss on the object's state (fgbench.policy, `aux_keys`): lift
-# 39/50 (6000 steps and checkpoint selection, its task file's default: 45/50), can 47/50, 6-21 min of training each here.
+# Training defaults per modality; results/policies.csv has what they reach. Image policies add an
+# auxiliary loss on the object's state (fgbench.policy, `aux_keys`): on the action loss alone their
+# conv trunk does not learn to localise the object (docs/experiments.md).
 # A task file's [policy.<modality>] table overrides these for its task (square's does, and says
 # why), and a call or a profile overrides both.
 POLICY_DEFAULTS = {

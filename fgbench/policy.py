@@ -8,9 +8,8 @@ low_dim: an MLP over robomimic's low-dim keys, standardised with the demos' stat
 image:   per camera a small conv trunk with spatial softmax (keypoints), concatenated with the
          standardised proprioception, then an MLP. It is smaller than robomimic's ResNet-18 trunk
          because that trunk trains too slowly on two CPU cores to be rerun by users.
-         Trained on the action loss alone, the trunk did not learn where the object is (lift: a
-         linear probe from its keypoints to the cube's xy had R^2 < 0; the arm descended beside the
-         cube), because proprioception alone fits the demos' actions well. `aux_keys` adds a
+         Trained on the action loss alone, the trunk does not learn where the object is, because
+         proprioception alone fits the demos' actions well (docs/experiments.md). `aux_keys` adds a
          training-only linear head that predicts privileged state (the demos' `object` obs) from
          the encoder's input, so the keypoints must locate the object; the head is not used at run
          time and h, a are unchanged in meaning.
@@ -270,11 +269,10 @@ class TrainResult:
 def train_policy(config: PolicyConfig, train: list[Episode], valid: list[Episode], log=None) -> TrainResult:
     if not config.image_keys:
         return _train(config, train, valid, log)
-    # An image policy's backward pass fills with denormal floats as the keypoints sharpen: lift with
-    # the auxiliary loss slowed from 0.3 to 2 s a step (measured: 2.0 vs 0.25 s per forward-backward
-    # of its trained weights without and with flushing). Flushing them to zero changes no result
-    # that matters and is what GPUs do by default. (Low-dim policies never slowed; their training
-    # is left exactly as their cached checkpoints were made.)
+    # An image policy's backward pass fills with denormal floats as the keypoints sharpen, which
+    # slows a CPU training step several times over (docs/experiments.md). Flushing them to zero
+    # changes no result that matters and is what GPUs do by default. (Low-dim policies do not slow
+    # down; their training is left exactly as their cached checkpoints were made.)
     torch.set_flush_denormal(True)
     try:
         return _train(config, train, valid, log)
