@@ -8,7 +8,9 @@ Each of them reads one vector per control step, either
                     are skipped (camera frames are not low-dim; the image baselines read them).
 
 and standardises it with the mean and standard deviation of the training successes (per dimension,
-std floored at 1e-6 so constant dimensions stay finite), as baselines/distance.py does.
+in float64, std floored at 1e-6 so constant dimensions stay finite). `InputStandardiser` is the one
+standardiser of the feature-level detectors: these three, the distance baselines (output in float64)
+and FailGuard.
 """
 
 from __future__ import annotations
@@ -58,11 +60,14 @@ class ChoosesInput:
 
 
 class InputStandardiser:
-    """Picks a detector's per-step input vector from a Rollout or Frame and standardises it."""
+    """Picks a detector's per-step input vector from a Rollout or Frame and standardises it: statistics
+    in float64, standardised vectors returned as `dtype` (float32 for the networks, float64 for the
+    distance baselines)."""
 
-    def __init__(self, name: str, input: str):
+    def __init__(self, name: str, input: str, dtype=np.float32):
         check_input(name, input)
         self.name, self.input = name, input
+        self.dtype = np.dtype(dtype).type
         self.keys: list[str] = []
         self.mean: np.ndarray | None = None
         self.std: np.ndarray | None = None
@@ -99,7 +104,7 @@ class InputStandardiser:
 
     # -- fitting and standardising --------------------------------------------------------------
     def fit(self, successes: Sequence[Rollout]) -> list[np.ndarray]:
-        """Learn mean/std from the successes; returns their standardised (T, D) float32 arrays."""
+        """Learn mean/std from the successes; returns their standardised (T, D) arrays."""
         if self.input == "low_dim":
             self.keys = self._low_dim_keys(successes[0].obs)
             if not self.keys:
@@ -123,15 +128,20 @@ class InputStandardiser:
             what = "features" if self.input == "features" else f"low-dim obs (keys {self.keys})"
             raise FgbenchError(f"{self.name} was trained on {len(self.mean)}-d {what}, got {x.shape[-1]}-d; "
                                "score rollouts of the policy and task it was trained for")
-        return ((x - self.mean) / self.std).astype(np.float32)
+        return ((x - self.mean) / self.std).astype(self.dtype)
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """Raw input vectors (..., D), already picked, standardised."""
+        self._require_fitted()
+        return self._apply(np.asarray(x, dtype=np.float64))
 
     def rollout(self, rollout: Rollout) -> np.ndarray:
-        """(T, D) standardised float32."""
+        """(T, D) standardised."""
         self._require_fitted()
         return self._apply(self._raw_rollout(rollout))
 
     def frame(self, frame: Frame) -> np.ndarray:
-        """(D,) standardised float32."""
+        """(D,) standardised."""
         self._require_fitted()
         return self._apply(self._raw_frame(frame))
 

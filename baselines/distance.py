@@ -1,7 +1,7 @@
 """Distance baselines on the same [h, a] features FailGuard reads: cheap, and the bar it must clear.
 
-Both standardise features with the training successes' statistics and score every step on its
-own (no temporal context).
+Both standardise features with the training successes' statistics (the shared InputStandardiser,
+here in float64) and score every step on its own (no temporal context).
 """
 
 from __future__ import annotations
@@ -12,37 +12,29 @@ import numpy as np
 from sklearn.covariance import LedoitWolf
 from sklearn.neighbors import NearestNeighbors
 
+from fgbench.baselines._features import InputStandardiser, training_successes
 from fgbench.data import Frame, Rollout
 from fgbench.detector import Detector, register_detector
-from fgbench.errors import FgbenchError
 
 
 class _FeatureDetector(Detector):
     """Per-step detector over standardised features; subclasses define `_fit` and `_distance`."""
 
-    def fit(self, train: Sequence[Rollout]) -> None:
-        successes = [r for r in train if r.success]
-        if not successes:
-            raise FgbenchError(f"{self.name} needs at least one training success")
-        x = np.concatenate([r.features for r in successes]).astype(np.float64)
-        self.mean, self.std = x.mean(0), np.maximum(x.std(0), 1e-6)
-        self._fit((x - self.mean) / self.std)
+    def __init__(self, seed: int = 0, **config):
+        super().__init__(seed=seed, **config)
+        self.inputs = InputStandardiser(self.name, "features", dtype=np.float64)
 
-    def _standardise(self, f: np.ndarray) -> np.ndarray:
-        if not hasattr(self, "mean"):
-            raise FgbenchError(f"{self.name} is not fitted: call fit() before scoring")
-        if f.shape[-1] != len(self.mean):
-            raise FgbenchError(f"{self.name} was trained on {len(self.mean)}-d features, got {f.shape[-1]}-d")
-        return (np.asarray(f, dtype=np.float64) - self.mean) / self.std
+    def fit(self, train: Sequence[Rollout]) -> None:
+        self._fit(np.concatenate(self.inputs.fit(training_successes(self.name, train))))
 
     def reset(self) -> None:
         pass
 
     def step(self, frame: Frame) -> float:
-        return float(self._distance(self._standardise(frame.features)[None])[0])
+        return float(self._distance(self.inputs.frame(frame)[None])[0])
 
     def score(self, rollout: Rollout) -> np.ndarray:
-        return self._distance(self._standardise(rollout.features))
+        return self._distance(self.inputs.rollout(rollout))
 
 
 @register_detector("mahalanobis")

@@ -33,12 +33,15 @@ import abc
 import importlib
 import pkgutil
 from dataclasses import dataclass
-from typing import ClassVar, Literal, Sequence
+from typing import TYPE_CHECKING, ClassVar, Literal, Sequence
 
 import numpy as np
 
 from fgbench.data import Frame, Rollout
 from fgbench.registry import Registry
+
+if TYPE_CHECKING:
+    from fgbench.figures import FigureContext, FigureEntry
 
 Consumes = Literal["features", "low_dim", "images"]
 
@@ -97,10 +100,15 @@ class Detector(abc.ABC):
         self.reset()
         return np.array([self.step(f) for f in rollout.frames_iter()], dtype=np.float64)
 
+    def figures(self, context: FigureContext) -> list[FigureEntry]:
+        """The fitted detector's own figures of one cell for `fgbench report` (fgbench.figures)."""
+        return []
+
 
 def _load_builtin_detectors() -> None:
     import fgbench.baselines as pkg
 
+    # modules and packages alike (a package's __init__ imports the module that registers)
     for info in pkgutil.iter_modules(pkg.__path__):
         importlib.import_module(f"{pkg.__name__}.{info.name}")
 

@@ -3,14 +3,15 @@
 Figures (PNG, beside index.html):
     roc_pr_<task>_<modality>.png      ROC and PR curves of every detector on the pooled test set
     scores_<task>_<modality>.png      per-step scores over time, successes vs failures, with τ
-    tsne_<task>_<modality>.png        the paper's Figure 5: t-SNE of FailGuard's embeddings e of every
-                                      window of one test success and one test failure
-    noise_shell_<task>_<modality>.png the paper's Figure 7: a training success's standardised features
-                                      f⁺ and their trajectory-noise negatives f⁻ (the shell)
+and each detector's own, drawn by its `figures` hook (fgbench.figures) from its lowest seed's fit:
+    tsne_<task>_<modality>.png        FailGuard: the paper's Figure 5, t-SNE of its embeddings e of
+                                      every window of one test success and one test failure
+    noise_shell_<task>_<modality>.png FailGuard: the paper's Figure 7, a training success's
+                                      standardised features f⁺ and their trajectory-noise negatives f⁻
 
 Nothing here collects a rollout or fits a detector. Every input is found by the key its protocol
 stored it under: the per-step test scores of a results row by its rollout-file hashes
-(`detection.scores_path`), rollout files by their content hash, the fitted FailGuard by the key
+(`detection.scores_path`), rollout files by their content hash, a fitted detector by the key
 `calibrated_detector` caches it under. A figure whose inputs are not in the cache is not drawn;
 the page says which command makes them. The tables are the leaderboard's (fgbench.leaderboard).
 """
@@ -21,7 +22,7 @@ import html
 import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,20 +31,9 @@ import pandas as pd
 from fgbench import cache
 from fgbench.cache import atomic_path
 from fgbench.errors import FgbenchError
-
-MAX_TSNE_STEPS = 200  # per rollout in Figure 5; longer rollouts are subsampled evenly
-MAX_SHELL_STEPS = 120  # positive steps in Figure 7 (each with c negatives)
-
-
-@dataclass
-class FigureEntry:
-    """One figure of the page: drawn (file set) or not (missing says why and what makes its inputs)."""
-
-    title: str
-    file: str | None = None  # PNG name relative to the report directory
-    caption: str = ""
-    missing: str = ""
-    notes: list[str] = field(default_factory=list)  # partial gaps (e.g. one detector's scores absent)
+from fgbench.figures import FigureContext, FigureEntry
+from fgbench.figures import new_figure as _figure
+from fgbench.figures import save_png as _save
 
 
 @dataclass
@@ -123,69 +113,16 @@ def find_rollout_file(task: str, modality: str, file_hash: str) -> Path | None:
     return None
 
 
-def failguard_pickle(task: str, modality: str, seed: int, files: dict, config: dict, alpha: float) -> Path:
-    """Where `detection.calibrated_detector` caches the fitted FailGuard of these rollouts."""
+def detector_pickle(task: str, modality: str, detector: str, seed: int, files: dict, config: dict,
+                    alpha: float) -> Path:
+    """Where `detection.calibrated_detector` caches the fitted detector of these rollouts."""
     from fgbench.protocols.detection import detector_path
 
-    return detector_path(task, modality, "failguard", seed, files, config, alpha)
-
-
-# ----------------------------------------------------------------------------------------------
-# FailGuard internals for Figures 5 and 7 (its own code, observed; nothing re-implemented)
-
-
-def failguard_embeddings(det, rollout) -> tuple[np.ndarray, np.ndarray]:
-    """FailGuard's embedding e of the window ending at every step of `rollout`, and its scores.
-
-    Runs the detector's own `score` and records what enters the logit head (= e, see
-    FailGuardNet.forward), so the windows are exactly those it scores."""
-    captured = []
-    hook = det.net.head.register_forward_hook(lambda module, inputs, output: captured.append(inputs[0].detach()))
-    try:
-        scores = det.score(rollout)
-    finally:
-        hook.remove()
-    e = np.concatenate([c.reshape(-1, c.shape[-1]).numpy() for c in captured])
-    if len(e) != len(rollout):
-        raise FgbenchError(f"failguard produced {len(e)} embeddings for {len(rollout)} steps")
-    return e, scores
-
-
-def noise_negatives(train_successes: list, config: dict, which: int = 0,
-                    seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Standardised features f⁺ of training success `which` and c = negatives_per_positive noisy
-    copies f⁻ of every step, drawn by FailGuard's own augmentation (`_Trajectories.augment`) with
-    the standardisation FailGuard.fit computes from the training successes. -> (T, D), (T, c, D)."""
-    import torch
-
-    from fgbench.baselines.failguard import FailGuard, _Trajectories
-
-    det = FailGuard(seed=seed, **config)
-    det._standardise_fit(train_successes)
-    r = train_successes[which]
-    f = det._standardise(r.features.astype(np.float64))
-    k_hidden = f.shape[1] - r.action_dim
-    traj = _Trajectories([f], [0], det.cfg, k_hidden)
-    T = len(f)
-    x = traj.feats[0][None]  # the whole trajectory as one window: every step gets its own noise
-    neg = traj.augment(x, torch.tensor([T - 1]), torch.tensor([0]), torch.tensor([T - 1]),
-                       det.cfg.negatives_per_positive, torch.Generator().manual_seed(seed))
-    return f, neg[0].permute(1, 0, 2).numpy()
+    return detector_path(task, modality, detector, seed, files, config, alpha)
 
 
 # ----------------------------------------------------------------------------------------------
 # Plots
-
-
-def _figure(width: float, height: float):
-    from matplotlib.figure import Figure  # no pyplot: no global state, no display backend
-
-    return Figure(figsize=(width, height), layout="constrained")
-
-
-def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
 
 
 def _colours(detectors: list[str]) -> dict[str, tuple]:
@@ -266,88 +203,6 @@ def plot_score_curves(sets: list[ScoreSet], path: Path, title: str) -> None:
         ax.set_visible(False)
     fig.suptitle(title)
     _save(fig, path)
-
-
-def _tsne(x: np.ndarray, seed: int = 0) -> np.ndarray:
-    from sklearn.manifold import TSNE
-
-    perplexity = float(min(30.0, max(2.0, (len(x) - 1) / 3)))
-    return TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(x)
-
-
-def _stride(n: int, most: int) -> np.ndarray:
-    return np.unique(np.linspace(0, n - 1, min(n, most)).round().astype(int))
-
-
-def plot_embedding_tsne(det, success, failure, path: Path, threshold: float, title: str) -> None:
-    """Figure 5: t-SNE of e over the windows of one success and one failure (unit-normalised, as
-    the contrastive loss sees them), coloured by time; beside it, the two rollouts' scores."""
-    emb_s, score_s = failguard_embeddings(det, success)
-    emb_f, score_f = failguard_embeddings(det, failure)
-    keep_s, keep_f = _stride(len(emb_s), MAX_TSNE_STEPS), _stride(len(emb_f), MAX_TSNE_STEPS)
-    e = np.concatenate([emb_s[keep_s], emb_f[keep_f]])
-    e = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
-    xy = _tsne(e)
-    xy_s, xy_f = xy[: len(keep_s)], xy[len(keep_s):]
-    from matplotlib import colormaps
-    from matplotlib.colors import ListedColormap
-
-    fig = _figure(12, 5)
-    ax, sax = fig.subplots(1, 2, width_ratios=[1.3, 1])
-    for pts, keep, cmap, marker, name in ((xy_s, keep_s, "Blues", "o", "success"),
-                                          (xy_f, keep_f, "Reds", "^", "failure")):
-        shades = ListedColormap(colormaps[cmap](np.linspace(0.3, 1.0, 256)))  # no near-white points
-        ax.plot(pts[:, 0], pts[:, 1], color="lightgrey", lw=0.6, zorder=1)
-        sc = ax.scatter(pts[:, 0], pts[:, 1], c=keep, cmap=shades, marker=marker, s=16, zorder=2, label=name)
-        cb = fig.colorbar(sc, ax=ax, fraction=0.04, pad=0.01)
-        cb.set_label(f"{name}: step", fontsize=8)
-        ax.annotate("start", pts[0], fontsize=7)
-        ax.annotate("end", pts[-1], fontsize=7)
-    ax.set(title="t-SNE of FailGuard embeddings e (one point per window)", xticks=[], yticks=[])
-    ax.legend(fontsize=8)
-    sax.plot(score_s, color="tab:blue", label="success")
-    sax.plot(score_f, color="tab:red", label="failure")
-    if np.isfinite(threshold):
-        sax.axhline(threshold, color="black", ls="--", lw=1, label="τ")
-    sax.set(title="their FailGuard scores", xlabel="step", ylabel="score")
-    sax.grid(alpha=0.3)
-    sax.legend(fontsize=8)
-    fig.suptitle(title)
-    _save(fig, path)
-
-
-def plot_noise_shell(pos: np.ndarray, neg: np.ndarray, path: Path, title: str) -> dict:
-    """Figure 7: t-SNE of a success's f⁺ and its negatives f⁻; beside it, how far each negative
-    lies from its own positive against how close the trajectory's positives are to one another."""
-    keep = _stride(len(pos), MAX_SHELL_STEPS)
-    p, n = pos[keep], neg[keep]  # (P, D), (P, c, D)
-    c = n.shape[1]
-    flat = n.reshape(-1, n.shape[-1])
-    xy = _tsne(np.concatenate([p, flat]))
-    xy_p, xy_n = xy[: len(p)], xy[len(p):]
-    # distances over every step (the plot shows a subsample)
-    from sklearn.neighbors import NearestNeighbors
-
-    d_own = np.linalg.norm(neg - pos[:, None], axis=-1).ravel()
-    spacing = (NearestNeighbors(n_neighbors=2).fit(pos).kneighbors(pos)[0][:, 1] if len(pos) > 1
-               else np.zeros(0))
-    fig = _figure(12, 5)
-    ax, hax = fig.subplots(1, 2, width_ratios=[1.3, 1])
-    ax.scatter(xy_n[:, 0], xy_n[:, 1], s=7, color="tab:red", alpha=0.45, label=f"f⁻ (trajectory noise, {c} per step)")
-    sc = ax.scatter(xy_p[:, 0], xy_p[:, 1], s=14, c=keep, cmap="viridis", label="f⁺ (success steps)", zorder=3)
-    fig.colorbar(sc, ax=ax, fraction=0.04, pad=0.01).set_label("f⁺: step", fontsize=8)
-    ax.set(title="t-SNE of standardised features", xticks=[], yticks=[])
-    ax.legend(fontsize=8)
-    bins = np.linspace(0, max(d_own.max(), spacing.max(initial=0)) * 1.05, 40)
-    hax.hist(spacing, bins=bins, color="tab:green", alpha=0.6, label="f⁺ to nearest other f⁺")
-    hax.hist(d_own, bins=bins, color="tab:red", alpha=0.6, label="f⁻ to its own f⁺")
-    hax.set(title="distances in the standardised feature space", xlabel="Euclidean distance", ylabel="count")
-    hax.legend(fontsize=8)
-    hax.grid(alpha=0.3)
-    fig.suptitle(title)
-    _save(fig, path)
-    return {"median_negative_distance": float(np.median(d_own)),
-            "median_positive_spacing": float(np.median(spacing)) if len(spacing) else math.nan}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -450,90 +305,69 @@ def _curve_figures(df: pd.DataFrame, task: str, modality: str, profile: str, out
     return [roc, curves]
 
 
-def _failguard_figures(df: pd.DataFrame, task: str, modality: str, profile: str, alpha: float,
-                       out: Path) -> list[FigureEntry]:
-    cell = f"{task} / {modality}"
-    fig5 = FigureEntry(f"{cell}: FailGuard embeddings of a success and a failure (the paper's Figure 5)")
-    fig7 = FigureEntry(f"{cell}: the noise-augmentation shell (the paper's Figure 7)")
-    rows = df[(df.detector == "failguard") & (df.metric == "auroc") & (df.pool == "pooled")].sort_values("seed")
-    hint = _run_hint(task, modality, "failguard", profile)
-    if rows.empty:
-        not_run = df[(df.detector == "failguard") & (df.metric == "not_run")]
-        why = (f"FailGuard did not run here: {not_run.reason.iloc[0]}" if len(not_run)
-               else f"FailGuard has no results in this cell: run {hint} first")
-        fig5.missing = fig7.missing = why
-        return [fig5, fig7]
-    row = rows.iloc[0]
-    seed, files = int(row.seed), json.loads(row.rollout_files)
-    config = json.loads(row.detector_config) if isinstance(row.detector_config, str) else {}
+def _detector_figures(df: pd.DataFrame, task: str, modality: str, profile: str, alpha: float,
+                      out: Path) -> list[FigureEntry]:
+    """The figures of every detector of the cell whose class has a `figures` hook, from its lowest
+    seed's cached fit; where the fit or the training rollouts are not cached, one entry saying so
+    and which command makes them."""
+    from fgbench.detector import Detector, get_detector
+    from fgbench.protocols.detection import load_detector_payload
     from fgbench.rollout import load_rollouts
 
-    def rollouts(key: str):
-        path = find_rollout_file(task, modality, files[key]) if key in files else None
-        return (load_rollouts(path, with_frames=False), path) if path else (None, None)
-
-    # Figure 7: needs only the training rollouts (FailGuard's standardisation and noise come from them)
-    train, train_path = rollouts("train")
-    if train is None:
-        fig7.missing = (f"the training rollouts of this cell (file hash {files.get('train')}) are not in the cache "
-                        f"({cache.cache_root() / 'rollouts'}): run {hint} first")
-    else:
-        successes = [r for r in train if r.success]
-        if len(successes) < 1:
-            fig7.missing = f"{train_path} holds no training success"
-        else:
-            pos, neg = noise_negatives(successes, config, which=0, seed=seed)
-            fig7.file = f"noise_shell_{_slug(task, modality)}.png"
-            stats = plot_noise_shell(pos, neg, out / fig7.file,
-                                     f"{cell}: training success seed {successes[0].seed} and its "
-                                     "FailGuard negatives")
-            fig7.caption = (f"The first training success of {cell} (rollout seed {successes[0].seed}, "
-                            f"{len(pos)} steps, {pos.shape[1]}-d features [h, a] standardised as FailGuard does) and "
-                            f"{neg.shape[1]} negatives per step drawn by FailGuard's own augmentation "
-                            f"(`_Trajectories.augment`, noise `{config.get('noise', 'trajectory')}`: f⁻ = f⁺ + ε, "
-                            "ε ~ N(0, σ²) with σ the trajectory's own per-dimension standard deviation). "
-                            f"Left: t-SNE of both (at most {MAX_SHELL_STEPS} evenly spaced steps); right: each "
-                            f"negative lies a median {stats['median_negative_distance']:.2f} from its own positive, "
-                            "while neighbouring positives lie a median "
-                            f"{stats['median_positive_spacing']:.2f} apart"
-                            + (": the negatives form a shell around the success trajectory rather than filling it."
-                               if stats["median_negative_distance"] > stats["median_positive_spacing"] else
-                               ": here the negatives do not lie beyond the positives' own spacing (no clear shell)."))
-    # Figure 5: the fitted detector and the test rollouts
-    from fgbench.protocols.detection import load_detector_payload
-
-    pickle_path = failguard_pickle(task, modality, seed, files, config, alpha)
-    if not pickle_path.exists():
-        fig5.missing = (f"the fitted FailGuard (seed {seed}) of these rollouts is not in the cache under the current "
-                        f"code ({pickle_path} does not exist): run {hint} first")
-        return [fig5, fig7]
-    success = failure = None
-    for key in [k for k in files if k.startswith("test/")]:
-        test, _ = rollouts(key)
-        if test is None:
+    cell, slug = f"{task} / {modality}", _slug(task, modality)
+    entries = []
+    for detector in dict.fromkeys(df.detector):
+        try:
+            cls = get_detector(detector)
+        except FgbenchError:  # in the results but not installed here
             continue
-        if success is None and key == "test/in_domain":
-            success = next((r for r in test if r.success), None)
-        if failure is None:
-            failure = next((r for r in test if not r.success), None)
-    if success is None or failure is None:
-        present = [k for k in files if k.startswith("test/") and find_rollout_file(task, modality, files[k])]
-        fig5.missing = (f"needs an in-domain test success and a test failure from the cache; test files present: "
-                        f"{present or 'none'} (in {cache.cache_root() / 'rollouts'}): run {hint} first")
-        return [fig5, fig7]
-    payload = load_detector_payload(pickle_path)
-    fig5.file = f"tsne_{_slug(task, modality)}.png"
-    plot_embedding_tsne(payload["detector"], success, failure, out / fig5.file, float(payload["threshold"]),
-                        f"{cell}: FailGuard seed {seed}")
-    fig5.caption = (f"FailGuard (seed {seed}, the fit the detection protocol cached) embeds the window ending at every "
-                    f"step of two test rollouts of {cell}: the first in-domain success (rollout seed "
-                    f"{success.seed}) and the first failure in test order (condition "
-                    f"`{failure.condition}`, rollout seed {failure.seed}), not "
-                    "chosen by score. Left: t-SNE of the unit-normalised embeddings e (at most "
-                    f"{MAX_TSNE_STEPS} evenly spaced windows per rollout), shade = step; right: the same rollouts' "
-                    "scores σ(ŷ)" + (" and the threshold τ." if np.isfinite(float(payload["threshold"])) else
-                                     f"; τ is undefined here ({payload.get('reason') or 'not finite'})."))
-    return [fig5, fig7]
+        if cls.figures is Detector.figures:
+            continue
+        missing = FigureEntry(f"{cell}: the figures of {detector}")
+        rows = df[(df.detector == detector) & (df.metric == "auroc") & (df.pool == "pooled")].sort_values("seed")
+        hint = _run_hint(task, modality, detector, profile)
+        if rows.empty:
+            not_run = df[(df.detector == detector) & (df.metric == "not_run")]
+            missing.missing = (f"{detector} did not run here: {not_run.reason.iloc[0]}" if len(not_run)
+                               else f"{detector} has no results in this cell: run {hint} first")
+            entries.append(missing)
+            continue
+        row = rows.iloc[0]
+        seed, files = int(row.seed), json.loads(row.rollout_files)
+        config = json.loads(row.detector_config) if isinstance(row.detector_config, str) else {}
+
+        def rollouts(key: str):
+            path = find_rollout_file(task, modality, files[key]) if key in files else None
+            return load_rollouts(path, with_frames=False) if path else None
+
+        pickle_path = detector_pickle(task, modality, detector, seed, files, config, alpha)
+        train = rollouts("train") if pickle_path.exists() else None
+        if train is None:
+            missing.missing = (
+                f"the fitted {detector} (seed {seed}) of these rollouts is not in the cache under the current code "
+                f"({pickle_path} does not exist)" if not pickle_path.exists() else
+                f"the training rollouts of this cell (file hash {files.get('train')}) are not in the cache "
+                f"({cache.cache_root() / 'rollouts'})") + f": run {hint} first"
+            entries.append(missing)
+            continue
+        success = failure = None
+        for key in [k for k in files if k.startswith("test/")]:
+            test = rollouts(key)
+            if test is None:
+                continue
+            if success is None and key == "test/in_domain":
+                success = next((r for r in test if r.success), None)
+            if failure is None:
+                failure = next((r for r in test if not r.success), None)
+        present = ""
+        if success is None or failure is None:
+            keys = [k for k in files if k.startswith("test/") and find_rollout_file(task, modality, files[k])]
+            present = f"test files present: {keys or 'none'} (in {cache.cache_root() / 'rollouts'})"
+        payload = load_detector_payload(pickle_path)
+        context = FigureContext(cell, slug, out, float(payload["threshold"]), payload.get("reason") or "", seed,
+                                train, success, failure, hint, present)
+        entries += payload["detector"].figures(context)
+    return entries
 
 
 def _protocol_figures(results: Path, profile: str, out: Path) -> list[FigureEntry]:
@@ -658,7 +492,7 @@ def build_report(profile: str = "default", out: Path | None = None, results: Pat
         cell_df = df[(df.task == task) & (df.modality == modality)]
         log(f"report: {task} / {modality}")
         entries = _curve_figures(cell_df, task, modality, profile, out)
-        entries += _failguard_figures(cell_df, task, modality, profile, alpha, out)
+        entries += _detector_figures(cell_df, task, modality, profile, alpha, out)
         figures[f"{task} / {modality}"] = entries
     protocol = _protocol_figures(results, profile, out)
     if protocol:

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from fgbench.baselines.failguard import ABLATIONS, FailGuard, FailGuardConfig, FailGuardNet, _Trajectories
+from fgbench.baselines.failguard import ABLATIONS, FailGuard, FailGuardConfig, FailGuardNet
+from fgbench.baselines.failguard.detector import _Trajectories
 from fgbench.data import Rollout
 from fgbench.errors import FgbenchError
 

@@ -16,8 +16,8 @@ from fgbench.cli import app
 from fgbench.errors import FgbenchError
 from fgbench.hdf5io import Episode, write_dataset
 from fgbench.profile import PROFILES
-from fgbench.report import (build_report, failguard_embeddings, failguard_pickle, find_rollout_file,
-                            noise_negatives)
+from fgbench.baselines.failguard.figures import noise_negatives
+from fgbench.report import build_report, detector_pickle, find_rollout_file
 from fgbench.results import results_dir, upsert_rows
 
 TINY = {"hidden_dim": 16, "layers": 1, "heads": 2, "ffn_dim": 32, "window": 8, "steps": 20, "eval_every": 10,
@@ -131,7 +131,7 @@ def test_report_page_loads_in_headless_chromium(report, tmp_path):
 
 def test_the_report_finds_the_fit_and_files_the_protocol_cached(env):
     sets, profile, fitted = env["sets"], env["profile"], env["fitted"]
-    assert failguard_pickle("lift", "low_dim", 0, sets.files, TINY, profile.alpha) == fitted.path
+    assert detector_pickle("lift", "low_dim", "failguard", 0, sets.files, TINY, profile.alpha) == fitted.path
     assert find_rollout_file("lift", "low_dim", sets.files["train"]).name == "lift-low_dim-in_domain-train.hdf5"
     assert find_rollout_file("lift", "low_dim", "0000000000000000") is None
 
@@ -139,9 +139,10 @@ def test_the_report_finds_the_fit_and_files_the_protocol_cached(env):
 def test_missing_inputs_skip_figures_and_say_which_command_makes_them(env, tmp_path, monkeypatch):
     monkeypatch.setenv("FGBENCH_CACHE", str(tmp_path / "empty-cache"))
     rep = build_report("smoke", out=tmp_path / "out", log=lambda m: None)
-    assert rep.drawn == [] and len(rep.missing) == 4
+    assert rep.drawn == [] and len(rep.missing) == 3  # the two curve figures and failguard's (one entry)
+    assert "the fitted failguard (seed 0) of these rollouts is not in the cache" in rep.missing[-1].missing
     page = (tmp_path / "out" / "index.html").read_text()
-    assert page.count("Not drawn") == 4 and "<img" not in page
+    assert page.count("Not drawn") == 3 and "<img" not in page
     assert "fgbench run --task lift --modality low_dim --detector failguard --profile smoke" in page
     assert "<table>" in page  # the tables need no cache
 
@@ -167,9 +168,9 @@ def test_no_detection_results_is_a_clear_error(tmp_path, monkeypatch):
 
 def test_embeddings_are_those_of_the_windows_failguard_scores(env):
     det, rollout = env["fitted"].detector, env["sets"].test[1]
-    e, scores = failguard_embeddings(det, rollout)
+    e, scores = det.embeddings(rollout)
     assert e.shape == (len(rollout), TINY["hidden_dim"])
-    np.testing.assert_allclose(scores, det.score(rollout))
+    np.testing.assert_array_equal(scores, det.score(rollout))
     det.reset()  # the last window's embedding is the streaming one
     for t in range(len(rollout)):
         det.step(rollout.frame(t))

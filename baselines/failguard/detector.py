@@ -1,34 +1,6 @@
-"""FailGuard: failure detection learned from success rollouts only (the paper's §4, appendix C/D).
-
-Input per step is f_t = [h_t, a_t], the policy's hidden state and action, standardised with the
-statistics of the training successes. Negatives are simulated: for each success trajectory j and
-feature dimension k, σ_jk² = var_t f_tk (over that trajectory's own steps), and
-
-    f⁻_t = f⁺_t + ε_t,   ε_tk ~ N(0, σ_jk²)   drawn independently per step and dimension,
-
-c negatives per positive window. A linear map to `hidden_dim`, a learned positional embedding and
-a decoder-only (causal) transformer turn the window of the most recent steps into an embedding e
-(the output at the window's last step); a linear head maps e to a logit ŷ. The loss is
-
-    L = L_cont(e⁺, e⁻) + α · L_BCE(ŷ, y),   y = 0 for f⁺, 1 for f⁻ (failure-prone),
-
-and the score of a step is σ(ŷ) of the window ending there. The paper names the contrastive term
-without its formula; two standard choices are offered (`contrastive=`):
-
-  "supcon" (default; Khosla et al. 2020, anchored on successes), over the batch B of embeddings
-      zᵢ = eᵢ/‖eᵢ‖ with labels yᵢ:
-          L = mean_{i: yᵢ=0}  -1/|P(i)| Σ_{p∈P(i)} log( exp(zᵢ·z_p/τ) / Σ_{a≠i} exp(zᵢ·z_a/τ) ),
-      P(i) = {p ≠ i : y_p = 0}. Successes pull together and push simulated failures away; the
-      failures are not anchors (see supcon_loss for why).
-  "infonce": for each positive window j, anchor z⁺_j, positive z⁺ of another success window in
-      the batch, negatives its own c augmentations:
-      L = mean_j -log( exp(z⁺_j·z⁺_π(j)/τ) / (exp(z⁺_j·z⁺_π(j)/τ) + Σ_i exp(z⁺_j·z⁻_ji/τ)) ).
-  "none": the "without contrastive loss" ablation.
-
-Model selection (early stopping) uses only a held-out part of the *training successes* and their
-augmentations: never a test rollout. Every ablation of the paper's Table 4 is a config switch
-(ABLATIONS below); the oracle "mixed data" needs real failures and declares so.
-"""
+"""FailGuard the detector: its config, the sampler of training windows and their simulated
+negatives (`_Trajectories`), training with early stopping on held-out training successes, and
+streaming/batch scoring. The method is described in the package docstring."""
 
 from __future__ import annotations
 
@@ -38,16 +10,20 @@ import time
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass, replace
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 
+from fgbench.baselines._features import InputStandardiser
+from fgbench.baselines.failguard.net import FailGuardNet, infonce_loss, supcon_loss
 from fgbench.data import Frame, Rollout
 from fgbench.detector import Detector, register_detector
 from fgbench.errors import FgbenchError
+
+if TYPE_CHECKING:
+    from fgbench.figures import FigureContext, FigureEntry
 
 NOISE_KINDS = ("trajectory", "fixed_large", "fixed_small", "timestep", "uniform", "laplace")
 CONTRASTIVE_KINDS = ("supcon", "infonce", "none")
@@ -101,75 +77,6 @@ class FailGuardConfig:
         if self.hidden_dim % self.heads:
             raise FgbenchError(f"hidden_dim {self.hidden_dim} must be divisible by heads {self.heads}")
 
-
-# The paper's Table 4, each as a change of the default config.
-ABLATIONS: dict[str, dict] = {
-    "fixed_large_noise": {"noise": "fixed_large"},
-    "fixed_small_noise": {"noise": "fixed_small"},
-    "timestep_noise": {"noise": "timestep"},
-    "uniform_noise": {"noise": "uniform"},
-    "laplace_noise": {"noise": "laplace"},
-    "all_trajectories": {"train_on": "all_trajectories"},
-    "no_contrastive": {"contrastive": "none"},
-    "no_bce": {"use_bce": False},
-    "mixed_data_oracle": {"train_on": "mixed"},
-}
-
-
-class FailGuardNet(nn.Module):
-    def __init__(self, feature_dim: int, cfg: FailGuardConfig):
-        super().__init__()
-        self.window = cfg.window
-        self.input_map = nn.Linear(feature_dim, cfg.hidden_dim)
-        self.position = nn.Embedding(cfg.window, cfg.hidden_dim)
-        layer = nn.TransformerEncoderLayer(cfg.hidden_dim, cfg.heads, cfg.ffn_dim, cfg.dropout, batch_first=True,
-                                           norm_first=True)
-        self.transformer = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(cfg.hidden_dim)
-        self.head = nn.Linear(cfg.hidden_dim, 1)
-        self.register_buffer("causal", nn.Transformer.generate_square_subsequent_mask(cfg.window), persistent=False)
-
-    def embed_all(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (B, L, D) windows starting at position 0 -> (B, L, hidden) causal embeddings: the
-        output at position p depends on steps 0..p only, so right-padding never leaks."""
-        length = x.shape[1]
-        h = self.input_map(x) + self.position.weight[:length]
-        return self.norm(self.transformer(h, mask=self.causal[:length, :length], is_causal=True))
-
-    def forward(self, x: torch.Tensor, last: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Embedding e and logit ŷ at each window's last real step (`last`: (B,) indices)."""
-        e = self.embed_all(x)[torch.arange(len(x)), last]
-        return e, self.head(e).squeeze(-1)
-
-
-def supcon_loss(z: torch.Tensor, labels: torch.Tensor, tau: float) -> torch.Tensor:
-    """Supervised contrastive loss with the successes (label 0) as anchors.
-
-    Simulated failures are only pushed away from successes, never pulled towards each other:
-    noise in every direction is no class to cluster, and asking it to be one collapses the
-    embedding (measured: cos(e+, e-) -> 0.94 and the BCE head at chance).
-    """
-    z = F.normalize(z, dim=-1)
-    sim = z @ z.T / tau
-    n = len(z)
-    self_mask = torch.eye(n, dtype=torch.bool)
-    sim = sim.masked_fill(self_mask, -1e9)
-    log_prob = sim - torch.logsumexp(sim, dim=1, keepdim=True)
-    anchors = labels == 0
-    positive = (labels[:, None] == labels[None, :]) & ~self_mask & anchors[:, None]
-    counts = positive.sum(1)
-    keep = counts > 0
-    return -((log_prob * positive).sum(1)[keep] / counts[keep]).mean()
-
-
-def infonce_loss(z_pos: torch.Tensor, z_neg: torch.Tensor, tau: float) -> torch.Tensor:
-    """z_pos: (B, d); z_neg: (B, c, d)."""
-    z_pos, z_neg = F.normalize(z_pos, dim=-1), F.normalize(z_neg, dim=-1)
-    other = z_pos.roll(1, dims=0)  # another success window of the batch as the positive
-    pos = (z_pos * other).sum(-1, keepdim=True) / tau
-    neg = torch.einsum("bd,bcd->bc", z_pos, z_neg) / tau
-    logits = torch.cat([pos, neg], dim=1)
-    return F.cross_entropy(logits, torch.zeros(len(z_pos), dtype=torch.long))
 
 
 class _Trajectories:
@@ -243,6 +150,7 @@ class FailGuard(Detector):
         super().__init__(seed=seed, **config)
         self.cfg = replace(FailGuardConfig(), **config)
         self.cfg.validate()
+        self.inputs = InputStandardiser(self.name, "features")  # float32 out, like the net
         self.net: FailGuardNet | None = None
         self.history: list[dict] = []
 
@@ -254,15 +162,12 @@ class FailGuard(Detector):
 
     # -- training -------------------------------------------------------------------------------
     def _standardise_fit(self, successes: Sequence[Rollout]) -> None:
-        stacked = np.concatenate([r.features for r in successes]).astype(np.float64)
-        self.mean = stacked.mean(0)
-        self.std = np.maximum(stacked.std(0), 1e-6)
+        """The standardisation alone (fit's first step; the latency benchmarks time untrained nets)."""
+        self.inputs.fit(successes)
 
     def _standardise(self, f: np.ndarray) -> np.ndarray:
-        if f.shape[-1] != len(self.mean):
-            raise FgbenchError(f"failguard was trained on {len(self.mean)}-d features, got {f.shape[-1]}-d; "
-                               "score rollouts of the policy it was trained for")
-        return ((f - self.mean) / self.std).astype(np.float32)
+        """Raw features (..., D) standardised with the training successes' statistics, float32."""
+        return self.inputs.apply(f)
 
     def fit(self, train: Sequence[Rollout]) -> None:
         cfg = self.cfg
@@ -282,7 +187,7 @@ class FailGuard(Detector):
         order = rng.permutation(len(positives))
         n_valid = max(1, int(round(cfg.valid_fraction * len(positives))))
         valid_idx, train_idx = order[:n_valid], order[n_valid:]
-        std = lambda rs: [self._standardise(r.features) for r in rs]  # noqa: E731
+        std = lambda rs: [self.inputs.rollout(r) for r in rs]  # noqa: E731
         pos_train = _Trajectories(std([positives[i] for i in train_idx]), [0] * len(train_idx), cfg, self.k_hidden)
         pos_valid = _Trajectories(std([positives[i] for i in valid_idx]), [0] * len(valid_idx), cfg, self.k_hidden)
         real_fail = _Trajectories(std(failures), [1] * len(failures), cfg, self.k_hidden) if cfg.train_on == "mixed" else None
@@ -385,32 +290,50 @@ class FailGuard(Detector):
 
     @torch.no_grad()
     def step(self, frame: Frame) -> float:
-        self._window.append(self._standardise(np.asarray(frame.features, dtype=np.float64)))
+        self._window.append(self.inputs.frame(frame))
         n = len(self._window)
-        x = torch.zeros(1, self.cfg.window, len(self.mean))
+        x = torch.zeros(1, self.cfg.window, self.inputs.dim)
         x[0, :n] = torch.from_numpy(np.stack(self._window))
         e, logit = self._online(x, torch.tensor([n - 1]))
         return float(self._score_embeddings(e, logit)[0])
 
-    @torch.no_grad()
     def score(self, rollout: Rollout) -> np.ndarray:
+        return self._windows(rollout)[1]
+
+    def embeddings(self, rollout: Rollout) -> tuple[np.ndarray, np.ndarray]:
+        """The embedding e (T, hidden_dim) of the window ending at every step, and the scores (T,):
+        the windows `score` scores (e is what enters the logit head)."""
+        parts, scores = self._windows(rollout)
+        return torch.cat(parts).numpy(), scores
+
+    @torch.no_grad()
+    def _windows(self, rollout: Rollout) -> tuple[list[torch.Tensor], np.ndarray]:
         """All windows at once: the first W steps share one causal pass; later steps need their own
-        window (positions restart at 0 for every window, as in streaming)."""
+        window (positions restart at 0 for every window, as in streaming). -> embeddings in step
+        order (in parts), scores."""
         if self.net is None:
             raise FgbenchError("failguard is not fitted: call fit() before scoring")
-        f = torch.as_tensor(self._standardise(rollout.features.astype(np.float64)))
+        f = torch.as_tensor(self.inputs.rollout(rollout))
         T, W = len(f), self.cfg.window
         scores = np.empty(T)
         head = f[: min(W, T)][None]
         e = self.net.embed_all(head)[0]
+        parts = [e]
         scores[: min(W, T)] = self._score_embeddings(e, self.net.head(e).squeeze(-1)).numpy()
         if T > W:
             windows = f.unfold(0, W, 1).permute(0, 2, 1)[1:]  # windows ending at W .. T-1
             for i in range(0, len(windows), 256):
                 chunk = windows[i : i + 256]
                 e, logit = self.net(chunk, torch.full((len(chunk),), W - 1))
+                parts.append(e)
                 scores[W + i : W + i + len(chunk)] = self._score_embeddings(e, logit).numpy()
-        return scores
+        return parts, scores
+
+    def figures(self, context: FigureContext) -> list[FigureEntry]:
+        """The paper's Figures 5 (embeddings t-SNE) and 7 (the noise shell) for `fgbench report`."""
+        from fgbench.baselines.failguard.figures import failguard_figures
+
+        return failguard_figures(self, context)
 
     def describe(self) -> dict:
         return asdict(self.cfg)

@@ -1,70 +1,5 @@
-"""AnomalyCLIP (Zhou et al., ICLR 2024, "AnomalyCLIP: Object-agnostic Prompt Learning for Zero-shot
-Anomaly Detection") as an image-level, single-frame failure detector.
-
-Method. CLIP stays frozen. Two text prompts with learnable context vectors, shared by every kind
-of object ("object-agnostic"),
-
-    g_n = "[V1] ... [Vn] object."            g_a = "[W1] ... [Wn] damaged object."
-
-are encoded by CLIP's text encoder; in addition, learnable tokens replace the first tokens of the
-sequence inside the first layers of the text transformer (the paper's "text prompt tuning": depth
-9, 4 tokens). The image-level anomaly score of an image x with CLIP image embedding f(x) is the
-probability of the abnormal prompt,
-
-    s(x) = exp(cos(f, g_a)/T) / (exp(cos(f, g_n)/T) + exp(cos(f, g_a)/T)),
-
-T = 0.07 as in the reference code (`temperature`; `temperature=None` uses CLIP's own logit scale,
-1/100 for OpenAI CLIP). With two prompts s is a monotone function of cos(f, g_a) - cos(f, g_n), so
-T changes no ranking metric at test time; it matters only for learning. The prompts are learned
-on an *auxiliary* labelled anomaly data set (the paper: on MVTec AD to test on everything else, on
-VisA to test on MVTec AD) and then used zero-shot on unseen objects and domains.
-
-What is implemented here
-  - the object-agnostic learnable context vectors (n = 12, N(0, 0.02) initialisation) and the
-    learnable tokens in the text encoder's layers (`text_deep_depth`, `text_deep_length`;
-    depth <= 1 turns them off);
-  - the image-level score above, from the global image embedding;
-  - `learn_prompts(images, labels)`: the image-level cross-entropy term of the paper's loss, with
-    CLIP frozen (Adam, lr 1e-3, betas (0.5, 0.999), batch 8, 15 epochs as in the reference code),
-    on any labelled image set; `save_prompts` / `load_prompts` and `prompts_path`;
-    `learn_prompts_from_mvtec(root)` reads the MVTec AD layout for the paper's training set.
-What is omitted, and why
-  - DPAM (diagonally prominent attention: V-V self-attention in the last 20 image-encoder layers)
-    and the multi-layer patch-level anomaly maps with their focal + dice losses. They exist for
-    pixel-level segmentation, need ground-truth masks to train, and the reference code takes the
-    image-level score from the global embedding without them. A frame-level failure detector only
-    uses the image-level score. Consequence: prompts learned here get the global CE term only, not
-    the local terms that the paper also back-propagates into them.
-  - the 518 px input of the reference code (interpolated position embedding). Benchmark frames are
-    84 x 84, so a larger input adds no detail; `image_size` (None = the model's native 336) sets it.
-
-On the benchmark the detector is zero-shot: `fit()` loads CLIP and the learned prompts and does not
-look at the benchmark rollouts, not even for normalisation (AUROC, AUPRC and the split-conformal
-threshold are all invariant to a monotone rescaling of the score, so normalising would change no
-reported number). Frames are the task's detector camera (84 x 84 uint8), resized to CLIP's input
-size with CLIP's own transform (bicubic, shortest side, centre crop) and normalisation. Cost:
-ViT-L-14-336 took 8-13 s per frame on this repository's shared 2-core CPU machine (measured with
-random weights), so benchmark-scale runs need a GPU or a `stride`.
-
-Auxiliary set and weights. No anomaly data set (MVTec AD, VisA) and no pretrained CLIP weights are
-on this machine, so the default configuration reports `not_run` until both exist:
-  (a) CLIP ViT-L-14-336 with OpenAI weights (open_clip tag "openai", the paper's backbone), found in
-      open_clip's cache under <weights_dir>/open_clip; get it on a machine with internet with
-          python -c "import open_clip; open_clip.create_model_and_transforms('ViT-L-14-336',
-              pretrained='openai', cache_dir='<weights_dir>/open_clip')"
-      (or point `clip_checkpoint` at a local open_clip checkpoint file);
-  (b) learned prompts at `prompts_path` (default <weights_dir>/anomalyclip/prompts-ViT-L-14-336-openai.pt):
-      learn them once on MVTec AD (the paper's choice for testing on other domains) with
-          from fgbench.baselines.anomalyclip import learn_prompts_from_mvtec
-          learn_prompts_from_mvtec("/data/mvtec_anomaly_detection")
-      (1,725 test images through ViT-L-14-336: a GPU job, minutes there, hours on a CPU).
-<weights_dir> is the config's `weights_dir`, else $FGBENCH_WEIGHTS, else ~/.cache/fgbench/weights.
-
-Without learned prompts the detector does not silently fall back: `prompts="handcrafted"` is an
-explicit option that uses the plain prompts "object." / "damaged object." (no learned context). It
-is the ablation the learned prompts replace, not AnomalyCLIP, and is labelled so in `describe()`.
-`clip_model="tiny"` builds a small random CLIP for tests: no weights, and not a result.
-"""
+"""AnomalyCLIP the detector: its config, CLIP and the prompts (learned, saved, loaded or handcrafted),
+and the image-level score per frame. The method is described in the package docstring."""
 
 from __future__ import annotations
 
@@ -76,15 +11,14 @@ from typing import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 
 from fgbench.baselines import _vision as V
+from fgbench.baselines.anomalyclip.prompts import PROMPTS_FORMAT, ObjectAgnosticPrompts, _prompt_tokens, _TextTower
 from fgbench.data import Frame, Rollout
 from fgbench.detector import Detector, register_detector
 from fgbench.errors import FgbenchError
 
 PROMPT_MODES = ("learned", "handcrafted")
-PROMPTS_FORMAT = "fgbench.anomalyclip.prompts/1"
 
 
 @dataclass(frozen=True)
@@ -144,98 +78,6 @@ class AnomalyCLIPConfig:
         return Path(self.prompts_path).expanduser() if self.prompts_path else self.default_prompts_path
 
 
-# -- text side ------------------------------------------------------------------------------------
-class _TextTower:
-    """The pieces of an open_clip text encoder the prompt learner needs (CLIP keeps them at the top
-    level, CustomTextCLIP under .text)."""
-
-    def __init__(self, clip):
-        import open_clip
-
-        owner = clip if isinstance(clip, open_clip.CLIP) else getattr(clip, "text", None)
-        needed = ("token_embedding", "positional_embedding", "transformer", "ln_final", "text_projection")
-        if owner is None or not all(hasattr(owner, k) for k in needed):
-            raise FgbenchError(f"anomalyclip needs an open_clip model with CLIP's own text transformer; "
-                               f"{type(clip).__name__} has a different text tower (e.g. a Hugging Face one)")
-        pool = getattr(owner, "text_pool_type", getattr(owner, "pool_type", "argmax"))
-        if pool != "argmax" or getattr(owner, "cls_emb", None) is not None:
-            raise FgbenchError(f"anomalyclip needs a text encoder pooled at the end-of-text token (argmax); "
-                               f"got {pool!r}")
-        self.owner = owner
-        self.token_embedding = owner.token_embedding
-        self.positional_embedding = owner.positional_embedding
-        self.blocks = owner.transformer.resblocks
-        self.ln_final = owner.ln_final
-        self.text_projection = owner.text_projection
-        self.context_length = int(owner.positional_embedding.shape[0])
-        self.width = int(owner.token_embedding.weight.shape[1])
-
-    @property
-    def attn_mask(self):
-        return getattr(self.owner, "attn_mask", None)
-
-    def encode_embeddings(self, x: torch.Tensor, tokens: torch.Tensor,
-                          deep: torch.Tensor | None = None) -> torch.Tensor:
-        """Text features of token embeddings x (B, L, width); `deep` (layers-1, k, width) replaces
-        positions 1..k before each of the blocks 1..len(deep) (the learnable tokens in the encoder)."""
-        x = x + self.positional_embedding.to(x.dtype)
-        mask = self.attn_mask
-        for i, block in enumerate(self.blocks):
-            if deep is not None and 1 <= i <= len(deep):
-                k = deep.shape[1]
-                x = torch.cat([x[:, :1], deep[i - 1].unsqueeze(0).expand(len(x), -1, -1), x[:, 1 + k:]], dim=1)
-            x = block(x, attn_mask=mask)
-        x = self.ln_final(x)
-        x = x[torch.arange(len(x), device=x.device), tokens.argmax(dim=-1)]
-        if isinstance(self.text_projection, nn.Linear):
-            return self.text_projection(x)
-        return x @ self.text_projection if self.text_projection is not None else x
-
-
-def _prompt_tokens(tokenizer, texts: list[str], tower: _TextTower) -> torch.Tensor:
-    tokens = tokenizer(texts)
-    if tokens.shape[1] != tower.context_length or int((tokens != 0).sum(dim=-1).max()) >= tower.context_length:
-        # the tokenizer truncates silently; a prompt that needs the whole context may have been cut
-        raise FgbenchError(f"anomalyclip prompts {texts} do not fit CLIP's {tower.context_length}-token context; "
-                           "use fewer context tokens (n_ctx) or a shorter object_name")
-    return tokens
-
-
-class ObjectAgnosticPrompts(nn.Module):
-    """The two learnable prompts "[V1..Vn] object." (normal, row 0) and "[W1..Wn] damaged object."
-    (abnormal, row 1), plus learnable tokens inside the text encoder shared by both."""
-
-    def __init__(self, tower: _TextTower, tokenizer, object_name: str, n_ctx: int, deep_depth: int,
-                 deep_length: int, seed: int = 0):
-        super().__init__()
-        self.object_name, self.n_ctx = object_name, n_ctx
-        placeholder = " ".join(["X"] * n_ctx)
-        tokens = _prompt_tokens(tokenizer, [f"{placeholder} {object_name}.", f"{placeholder} damaged {object_name}."],
-                                tower)
-        device = tower.token_embedding.weight.device
-        tokens = tokens.to(device)
-        with torch.no_grad():
-            embedded = tower.token_embedding(tokens)
-        self.register_buffer("tokens", tokens, persistent=False)
-        self.register_buffer("prefix", embedded[:, :1].clone(), persistent=False)  # start-of-text
-        self.register_buffer("suffix", embedded[:, 1 + n_ctx:].clone(), persistent=False)  # class words, ".", eot, pad
-        gen = torch.Generator().manual_seed(seed)
-        n_deep = max(0, min(deep_depth, len(tower.blocks)) - 1)
-        self.ctx = nn.Parameter(torch.randn(2, n_ctx, tower.width, generator=gen).mul_(0.02).to(device))
-        self.deep = nn.Parameter(torch.randn(n_deep, deep_length, tower.width, generator=gen).mul_(0.02).to(device))
-
-    def forward(self, tower: _TextTower) -> torch.Tensor:
-        """(2, D) unit-norm text features: row 0 normal, row 1 abnormal."""
-        x = torch.cat([self.prefix, self.ctx.to(self.prefix.dtype), self.suffix], dim=1)
-        deep = self.deep if len(self.deep) else None
-        return F.normalize(tower.encode_embeddings(x, self.tokens, deep), dim=-1)
-
-    def meta(self) -> dict:
-        return {"object_name": self.object_name, "n_ctx": self.n_ctx,
-                "deep_depth": len(self.deep) + 1 if len(self.deep) else 0, "deep_length": int(self.deep.shape[1])}
-
-
-# -- the detector ---------------------------------------------------------------------------------
 @register_detector("anomalyclip")
 class AnomalyCLIP(Detector):
     """AnomalyCLIP's image-level score per frame; zero-shot on the benchmark (see the module docstring)."""
@@ -461,46 +303,3 @@ class AnomalyCLIP(Detector):
         if self.prompt_history:
             out["prompt_history"] = {k: v for k, v in self.prompt_history.items() if k != "epoch_losses"}
         return out
-
-
-# -- the paper's auxiliary training set -----------------------------------------------------------
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
-def labelled_images_from_mvtec(root: str | Path, size: int, categories: Sequence[str] | None = None):
-    """MVTec AD's test split as (images (N, size, size, 3) uint8, labels (N,)): every
-    <root>/<category>/test/<type>/*.png, label 0 for type "good", 1 otherwise (AnomalyCLIP learns its
-    prompts on this split). Images are resized to size x size (bicubic) while loading."""
-    from PIL import Image
-
-    root = Path(root).expanduser()
-    cats = sorted(p.name for p in root.iterdir() if (p / "test").is_dir()) if root.is_dir() else []
-    if categories is not None:
-        cats = [c for c in cats if c in set(categories)]
-    if not cats:
-        raise FgbenchError(f"no MVTec AD categories under {root} (expected <root>/<category>/test/<type>/*.png)")
-    images, labels = [], []
-    for cat in cats:
-        for kind in sorted(p for p in (root / cat / "test").iterdir() if p.is_dir()):
-            for file in sorted(f for f in kind.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES):
-                with Image.open(file) as im:
-                    images.append(np.asarray(im.convert("RGB").resize((size, size), Image.BICUBIC), dtype=np.uint8))
-                labels.append(0 if kind.name == "good" else 1)
-    return np.stack(images), np.array(labels, dtype=np.int64)
-
-
-def learn_prompts_from_mvtec(root: str | Path, out: str | Path | None = None, *, epochs: int = 15, lr: float = 1e-3,
-                             batch_size: int = 8, seed: int = 0, **config) -> Path:
-    """Learn AnomalyCLIP prompts on MVTec AD's test split (the paper's auxiliary set for testing on
-    other domains) and save them to `out` (default: the config's prompts path). Needs the CLIP weights."""
-    det = AnomalyCLIP(seed=seed, **config)
-    det._ensure_model()
-    size = V.clip_image_size(det.clip)[0]
-    images, labels = labelled_images_from_mvtec(root, size)
-    det.learn_prompts(images, labels, epochs=epochs, lr=lr, batch_size=batch_size,
-                      trained_on=f"MVTec AD test split ({root})")
-    return det.save_prompts(out)
-
-
-__all__ = ["AnomalyCLIP", "AnomalyCLIPConfig", "ObjectAgnosticPrompts", "labelled_images_from_mvtec",
-           "learn_prompts_from_mvtec"]
