@@ -9,7 +9,7 @@ FGBENCH_WEIGHTS, else ~/.cache/fgbench/weights. Inside it:
                    models--<org>--<repo>/snapshots/<commit>/<file> for hub-hosted tags, or the
                    bare file for URL-hosted ones
     sam/           the official Segment Anything checkpoints (sam_vit_h_4b8939.pth, ...)
-    anomalyclip/   learned AnomalyCLIP prompts (see baselines/anomalyclip.py)
+    anomalyclip/   learned AnomalyCLIP prompts (see baselines/anomalyclip/)
 
 Availability checks (`*_missing`) only look at files; they never build a model or touch the
 network. Loading goes through the libraries' own entry points: `open_clip.create_model(name,

@@ -29,12 +29,10 @@ TARGET = {"on": "ratio", "op": ">=", "value": 0.95, "text": "<= 5 % slower"}
 
 
 class _TimedEnv:
-    """TaskEnvAdapter that also adds up the time its resets take."""
+    """A TaskEnv that also adds up the time its resets take."""
 
     def __init__(self, env):
-        from fgbench.protocols.restart import TaskEnvAdapter
-
-        self.inner = TaskEnvAdapter(env)
+        self.inner = env
         self.reset_seconds = 0.0
 
     def reset(self, seed):

@@ -70,7 +70,8 @@ def test_train_policy(benchmark, smoke_profile, smoke_demos):
 @pytest.fixture(scope="module")
 def train_rollouts(smoke_policy, smoke_profile, smoke_horizon):
     """The smoke profile's training split (its seeds), collected in this process."""
-    from fgbench.rollout import CollectConfig, collect, load_rollouts
+    from fgbench.data import load_rollouts
+    from fgbench.rollout import CollectConfig, collect
 
     n = size(smoke_profile.train_rollouts, 4)
     config = CollectConfig("lift", "low_dim", "in_domain", n=n, seed=10_000, fixed_length=True, horizon=smoke_horizon,

@@ -15,6 +15,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from fgbench.errors import FgbenchError
+from fgbench.protocols.base import Job
 
 app = typer.Typer(
     help="fgbench: benchmark runtime failure detectors for robot manipulation policies.",
@@ -59,7 +60,7 @@ def main(
     _guard(set_backend, backend or ("ray" if address else None), address)  # neither: FGBENCH_BACKEND decides
     if sim is not None:  # an environment variable, so worker processes take the same path
         os.environ["FGBENCH_SIM"] = sim.strip().lower()
-    from fgbench.envs import default_sim
+    from fgbench.sim import default_sim
 
     _guard(default_sim)  # an unknown path fails now, with a one-line error
 
@@ -107,11 +108,10 @@ def list_detectors(
     reasons = {}
     for name, cls in _guard(DETECTORS.items):
         traits = cls.traits()  # with the class's default config
-        kind = "sanity" if traits.is_sanity else ("oracle" if traits.needs_failures else "method")
         reasons[name] = reason = cls.unavailable_reason()
         status = "ready" if reason is None else \
             "not run: pretrained weights missing" if traits.needs_pretrained_weights else "not run"
-        table.add_row(name, traits.consumes, kind, status)
+        table.add_row(name, traits.consumes, traits.kind, status)
     console.print(table)
     missing = {name: why for name, why in reasons.items() if why is not None}
     if missing and verbose:
@@ -146,7 +146,8 @@ def env_check(
     steps: int = typer.Option(5, help="Zero-action steps timed per variant."),
 ) -> None:
     """Print versions and the rendering back-end, then build, reset and step every registered variant."""
-    from fgbench.envcheck import check_variant, versions
+    from fgbench.envcheck import check_variant
+    from fgbench.provenance import versions
     from fgbench.taskspec import MODALITIES, TASKS
 
     for key, value in versions().items():
@@ -308,13 +309,33 @@ def run(
     for mod in modality or (list(MODALITIES) if all_ else ["low_dim"]):
         for t in task or prof.tasks(mod):
             cells.append((t, mod))
-    detectors = detector or list(prof.detectors)
+    from fgbench import grid
+
     seed_list = None if seeds is None else list(range(seeds))
+    jobs = _guard(grid.plan, prof, cells, detector, seed_list, everything=all_)
     start = time.perf_counter()
     with _run_log(prof.name):
-        _run_cells(cells, detectors, prof, seed_list, workers, force, all_, _log)
+        failed = _guard(grid.run, jobs, prof, workers=workers, force=force, log=_log, done=_show)
+        if all_:
+            from fgbench import leaderboard as lb
+            from fgbench.results import results_dir
+
+            board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
+            _log(f"leaderboard -> {board}")
+    _exit_if_errors(failed)
     if all_:
         console.print(f"({time.perf_counter() - start:.0f} s in all)", highlight=False)
+
+
+def _show(job, path: Path) -> None:
+    """After each job: its protocol's summary (or the table it wrote)."""
+    from fgbench.protocols.base import PROTOCOLS
+
+    shown = PROTOCOLS.get(job.protocol).summary(path, job)
+    if shown is None:
+        _log(f"{job.protocol} {job.cell} -> {path}")
+    else:
+        console.print(shown, highlight=False, soft_wrap=True)
 
 
 @contextlib.contextmanager
@@ -341,13 +362,6 @@ def _log(message: str) -> None:
     runlog.logger.info(message)
 
 
-def _errors_in(path, protocol: str, task: str, modality: str, detectors, seeds) -> list[tuple]:
-    """The `error` rows this command's (detector, seed) evaluations left in a results table."""
-    from fgbench.protocols.detection import errors
-
-    return [(protocol, task, modality, *e) for e in errors(path, task, modality, list(detectors), seeds)]
-
-
 def _exit_if_errors(failed: list[tuple]) -> None:
     """Said at the end, after everything the other detectors could compute: each error, exit 1."""
     from fgbench.runlog import logger
@@ -361,65 +375,6 @@ def _exit_if_errors(failed: list[tuple]) -> None:
     err_console.print(f"{len(failed)} detector evaluation(s) failed; their rows say `error`. Fix them and run "
                       "again: only those are recomputed.", highlight=False)
     raise typer.Exit(1)
-
-
-def _run_cells(cells, detectors, prof, seed_list, workers, force, all_, log) -> None:
-    from fgbench.protocols.detection import run_detection, summary
-    from fgbench.runlog import stage
-
-    seeds = seed_list if seed_list is not None else list(range(prof.detector_seeds))
-    failed = []
-    for t, mod in cells:
-        with stage(f"detection {t}/{mod}"):
-            path = _guard(run_detection, t, mod, detectors, prof, seeds=seed_list, workers=workers, force=force,
-                          log=log)
-        console.print(_summary_table(summary(path, t, mod, detectors), f"{t} / {mod}: pooled test set  -> {path}"))
-        failed += _errors_in(path, "detection", t, mod, detectors, seeds)
-    if all_:  # the rest of the profile's grid, then the leaderboard
-        from fgbench import leaderboard as lb
-        from fgbench.protocols.ablation import run_ablation
-        from fgbench.protocols.restart import run_restart
-        from fgbench.protocols.timing import run_timing
-        from fgbench.results import results_dir
-
-        for t, mod in prof.cells(prof.timing_cells):
-            with stage(f"timing {t}/{mod}"):
-                path = _guard(run_timing, t, mod, detectors, prof, seeds=seed_list, workers=workers, log=log)
-            log(f"timing {t}/{mod} -> {path}")
-            failed += _errors_in(path, "timing", t, mod, detectors, seeds)
-        for t, mod in prof.cells(prof.restart_cells):
-            restart_seeds = seed_list or list(range(prof.restart_seeds))
-            with stage(f"restart {t}/{mod}"):
-                path = _guard(run_restart, t, mod, list(prof.restart_detectors), prof, seeds=restart_seeds,
-                              workers=workers, force=force, log=log)
-            log(f"restart {t}/{mod} -> {path}")
-            failed += _errors_in(path, "restart", t, mod, prof.restart_detectors, restart_seeds)
-        for t, mod in prof.cells(prof.ablation_cells):
-            with stage(f"ablation {t}/{mod}"):
-                path = _guard(run_ablation, t, mod, prof, seeds=list(range(prof.ablation_seeds)), workers=workers,
-                              force=force, log=log)
-            log(f"ablation {t}/{mod} -> {path}")
-            failed += _errors_in(path, "ablation", t, mod, ["failguard"], list(range(prof.ablation_seeds)))
-        board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
-        log(f"leaderboard -> {board}")
-    _exit_if_errors(failed)
-
-
-def _summary_table(rows: list[dict], title: str) -> Table:
-    """The detection summary as a table: AUROC and AUPRC mean ± std over seeds, or why not scored."""
-    def value(mean_std) -> str:
-        mean, std = mean_std
-        if mean != mean:  # NaN: no score
-            return ""
-        return f"{mean:.3f}" + (f" ± {std:.3f}" if std == std else "")
-
-    table = Table(title=title, title_justify="left")
-    for col in ("detector", "AUROC", "AUPRC", "seeds", "status"):
-        table.add_column(col, overflow="fold")
-    for r in rows:
-        status = r["status"] if len(r["status"]) <= 90 else r["status"][:87] + "..."
-        table.add_row(r["detector"], value(r["auroc"]), value(r["auprc"]), str(r["seeds"]), escape(status))
-    return table
 
 
 @app.command("restart")
@@ -442,19 +397,22 @@ def restart(
 ) -> None:
     """Restart experiment: stop at an alarm, reset, retry (at most twice) -> results/<profile>/restart.csv."""
     from fgbench.profile import PROFILES
-    from fgbench.protocols.restart import run_restart, summary
 
     prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
     prof.apply_sim()
-    with _run_log(prof.name):
-        path = _guard(run_restart, task, modality, detector or ["failguard"], prof,
-                      seeds=None if seeds is None else list(range(seeds)), settings=setting or ["paper"],
-                      episodes=episodes, p=p_disturb, max_restarts=max_restarts, workers=workers, force=force,
-                      log=_log)
-    console.print(f"[bold]{task} / {modality}[/] restart (mean over seeds)  -> {path}")
-    console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
-    _exit_if_errors(_errors_in(path, "restart", task, modality, detector or ["failguard"],
-                               list(range(seeds if seeds is not None else prof.detector_seeds))))
+    options = dict(settings=setting or ["paper"], episodes=episodes, p=p_disturb, max_restarts=max_restarts)
+    seed_list = range(seeds if seeds is not None else prof.detector_seeds)
+    _run_one(Job("restart", task, modality, tuple(detector or ["failguard"]), tuple(seed_list), options), prof,
+             workers, force)
+
+
+def _run_one(job, profile, workers: int | None, force: bool = False) -> None:
+    """One protocol job on one cell, from its own command: run it, show its summary, report errors."""
+    from fgbench import grid
+
+    with _run_log(profile.name):
+        failed = _guard(grid.run, [job], profile, workers=workers, force=force, log=_log, done=_show)
+    _exit_if_errors(failed)
 
 
 @app.command("timing")
@@ -475,18 +433,13 @@ def timing(
 ) -> None:
     """Timing: detection delay after an injected OoD shift, recovery after a slip -> results/<profile>/timing.csv."""
     from fgbench.profile import PROFILES
-    from fgbench.protocols.timing import run_timing, summary
 
     prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
     prof.apply_sim()
-    with _run_log(prof.name):
-        path = _guard(run_timing, task, modality, detector or list(prof.detectors), prof,
-                      seeds=None if seeds is None else list(range(seeds)), shift=shift, slip=slip or None, n=n,
-                      within=recover_within, workers=workers, log=_log)
-    console.print(f"[bold]{task} / {modality}[/] timing (shift: failed rollouts; slip: recovered ones)  -> {path}")
-    console.print(summary(path, task, modality).round(3).to_string(), highlight=False)
-    _exit_if_errors(_errors_in(path, "timing", task, modality, detector or list(prof.detectors),
-                               list(range(seeds if seeds is not None else prof.detector_seeds))))
+    options = dict(shift=shift, slip=slip or None, n=n, within=recover_within)
+    seed_list = range(seeds if seeds is not None else prof.detector_seeds)
+    _run_one(Job("timing", task, modality, tuple(detector or prof.detectors), tuple(seed_list), options), prof,
+             workers)
 
 
 @app.command("ablate")
@@ -500,23 +453,14 @@ def ablate(
     force: bool = typer.Option(False, help="Re-evaluate even if cached."),
 ) -> None:
     """FailGuard's Table-4 ablations on identical rollouts -> results/<profile>/ablation.csv."""
-    import pandas as pd
-
     from fgbench.profile import PROFILES
-    from fgbench.protocols.ablation import run_ablation
+    from fgbench.protocols.ablation import ABLATED
 
     prof = _guard(PROFILES.get, profile)
     prof.apply_sim()
-    with _run_log(prof.name):
-        path = _guard(run_ablation, task, modality, prof, ablations=ablation,
-                      seeds=None if seeds is None else list(range(seeds)), workers=workers, force=force, log=_log)
-    df = pd.read_csv(path)
-    df = df[(df.task == task) & (df.modality == modality) & (df.pool == "pooled") & df.metric.isin(["auroc", "auprc"])]
-    table = df.groupby(["ablation", "metric"])["value"].agg(["mean", "std"]).unstack("metric")
-    console.print(f"[bold]{task} / {modality}[/] FailGuard ablations (pooled; mean, std over seeds)  -> {path}")
-    console.print(table.round(3).to_string(), highlight=False)
-    _exit_if_errors(_errors_in(path, "ablation", task, modality, ["failguard"],
-                               list(range(seeds if seeds is not None else prof.detector_seeds))))
+    seed_list = range(seeds if seeds is not None else prof.detector_seeds)
+    _run_one(Job("ablation", task, modality, (ABLATED,), tuple(seed_list), dict(ablations=ablation)), prof,
+             workers, force)
 
 
 cache_app = typer.Typer(help="Inspect or prune the artifact cache (FGBENCH_CACHE, default .fgbench_cache).",

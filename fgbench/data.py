@@ -10,6 +10,7 @@ Rollout files (robomimic-layout HDF5) load into these.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -80,3 +81,28 @@ class Rollout:
     def frames_iter(self):
         for t in range(len(self)):
             yield self.frame(t)
+
+
+def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:
+    """Rollout file (written by fgbench.rollout.collect) -> in-memory Rollouts (features, obs, frames,
+    outcome, metadata). Reads HDF5 only: no simulator or policy is imported."""
+    from fgbench.hdf5io import read_dataset
+
+    extra = ("features", "success", "frames") if with_frames else ("features", "success")
+    out = []
+    for ep in read_dataset(path, extra_keys=extra):
+        first = int(ep.attrs.get("first_success_step", -1))
+        onset = int(ep.attrs.get("disturbance_start", -1))
+        out.append(Rollout(
+            features=ep.extra["features"],
+            success=bool(ep.attrs["success"]),
+            obs={k: v for k, v in ep.obs.items() if not k.endswith("_image")},
+            frames=ep.extra.get("frames"),
+            first_success_step=None if first < 0 else first,
+            action_dim=int(ep.attrs["action_dim"]),
+            condition=str(ep.attrs["condition"]),
+            disturbance_start=None if onset < 0 else onset,
+            seed=int(ep.attrs["seed"]),
+            meta={k: v for k, v in ep.attrs.items() if k not in ("num_samples", "first_success_step", *Rollout.TYPED)},
+        ))
+    return out

@@ -35,11 +35,12 @@ from pathlib import Path
 import numpy as np
 
 from fgbench import cache
-from fgbench.envs import EnvConfig, TaskEnv, default_sim, render_key
+from fgbench.envs import EnvConfig, TaskEnv, render_key
 from fgbench.errors import FgbenchError
 from fgbench.experts import get_expert
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
+from fgbench.sim import default_sim
 from fgbench.taskspec import get_task
 
 POST_SUCCESS_STEPS = 5

@@ -55,6 +55,11 @@ class Traits:
     needs_pretrained_weights: bool
     is_sanity: bool
 
+    @property
+    def kind(self) -> str:
+        """"sanity" (a reference floor), "oracle" (trains on failures too) or "method"."""
+        return "sanity" if self.is_sanity else "oracle" if self.needs_failures else "method"
+
 
 class Detector(abc.ABC):
     #: set by @register_detector
@@ -67,6 +72,8 @@ class Detector(abc.ABC):
     needs_failures: ClassVar[bool] = False
     #: a sanity reference (episode_length, random), not a method
     is_sanity: ClassVar[bool] = False
+    #: its paper's ablations: name -> the config change that makes it (run by the ablation protocol)
+    ablations: ClassVar[dict[str, dict]] = {}
 
     def __init__(self, seed: int = 0, **config):
         self.seed = int(seed)

@@ -2,28 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import platform
 import time
 from dataclasses import dataclass
-from importlib import metadata
 
 import numpy as np
 
 from fgbench.envs import make_env
-
-PACKAGES = ("fgbench", "robosuite", "mujoco", "torch", "numpy", "h5py", "scikit-learn", "pandas")
-
-
-def versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    out["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "")
-    return out
 
 
 @dataclass

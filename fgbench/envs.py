@@ -19,26 +19,11 @@ import fgbench  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import numpy as np
 
 from fgbench.errors import FgbenchError, SpecError
+from fgbench.sim import SIM_PATHS, default_sim
 from fgbench.taskspec import MaterialChange, PlacementChange, TaskSpec, VariantSpec, get_task
 
 CONTROL_FREQ = 20  # Hz, as robomimic collected its data
-SIM_PATHS = ("fast", "reference")  # fgbench.fastcontrol's control step, or robosuite's own env.step
 _fallbacks_told: set = set()  # (env name, reason) already said in this process
-
-
-def sim_key(sim: str | None = None) -> tuple:
-    """What a cache key made from environments stepped on `sim` (default: default_sim()) adds:
-    nothing on robosuite's own path, so artifacts made before the fast path existed keep their keys."""
-    sim = default_sim() if sim is None else sim
-    return () if sim == "reference" else ({"sim": sim},)
-
-
-def default_sim() -> str:
-    """The control-step path environments take unless told: FGBENCH_SIM (the CLI's `--sim`), else "fast"."""
-    sim = os.environ.get("FGBENCH_SIM", "").strip().lower() or "fast"
-    if sim not in SIM_PATHS:
-        raise FgbenchError(f"FGBENCH_SIM (--sim) {sim!r} unknown; choose from {', '.join(SIM_PATHS)}")
-    return sim
 
 
 def import_robosuite():
@@ -306,6 +291,17 @@ class TaskEnv:
         bind_render_context(self.env.sim)
         raw, reward, _, _ = (self._fast.step if self._fast is not None else self.env.step)(action)
         return self._observe(raw), float(reward), self.is_success()
+
+    def displace(self, disturbance) -> dict[str, np.ndarray]:
+        """Apply a "displace" disturbance now: move the object on its free joint by its offset, stop
+        it, and return fresh observations (without the refresh the policy would act on the pre-jump
+        pose for one step)."""
+        data = self.env.sim.data
+        qpos = data.get_joint_qpos(disturbance.joint).copy()
+        qpos[:3] += np.asarray(disturbance.offset)
+        data.set_joint_qpos(disturbance.joint, qpos)
+        data.set_joint_qvel(disturbance.joint, np.zeros(6))
+        return self.refresh()
 
     def refresh(self) -> dict[str, np.ndarray]:
         """Observations of the current sim state (after the state was changed from outside)."""

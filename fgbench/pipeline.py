@@ -13,13 +13,14 @@ import time
 from pathlib import Path
 
 from fgbench import cache
+from fgbench.data import load_rollouts
 from fgbench.demos import DemoConfig, add_privileged_obs, generate_demos, load_demos
 from fgbench.errors import FgbenchError, SpecError
 from fgbench.hdf5io import validate
 from fgbench.policy import PolicyConfig, train_policy
 from fgbench.provenance import cpu, provenance
 from fgbench.results import results_dir, upsert_rows
-from fgbench.rollout import CollectConfig, collect, episode_seconds, load_rollouts
+from fgbench.rollout import CollectConfig, collect, episode_seconds
 from fgbench.runlog import stage
 from fgbench.taskspec import get_task
 

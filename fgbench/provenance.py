@@ -3,14 +3,30 @@
 from __future__ import annotations
 
 import datetime as _dt
+import os
 import platform
 import subprocess
 import sys
 from functools import lru_cache
+from importlib import metadata
 from pathlib import Path
 
-from fgbench.envcheck import versions
-from fgbench.envs import default_sim
+from fgbench.sim import default_sim
+
+PACKAGES = ("fgbench", "robosuite", "mujoco", "torch", "numpy", "h5py", "scikit-learn", "pandas")
+
+
+def versions() -> dict[str, str]:
+    """Python's and the installed packages' versions (read from their metadata: nothing is imported)
+    and the rendering back-end."""
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    out["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "")
+    return out
 
 
 @lru_cache(maxsize=1)

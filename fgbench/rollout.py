@@ -18,11 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from fgbench import cache
-from fgbench.data import Rollout
-from fgbench.envs import EnvConfig, TaskEnv, default_sim, env_args, render_key
+from fgbench.envs import EnvConfig, TaskEnv, env_args, render_key
+from fgbench.episode import run_steps
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
 from fgbench.policy import BCPolicy, load_policy
+from fgbench.sim import default_sim
 from fgbench.taskspec import get_task
 
 
@@ -57,21 +58,11 @@ class CollectConfig:
         return d
 
 
-def displace(env: TaskEnv, joint: str, offset) -> dict:
-    """Move the object on free joint `joint` by `offset`, stop it, and return fresh observations
-    (without the refresh the policy would act on the pre-jump pose for one step)."""
-    sim = env.env.sim
-    qpos = sim.data.get_joint_qpos(joint).copy()
-    qpos[:3] += np.asarray(offset)
-    sim.data.set_joint_qpos(joint, qpos)
-    sim.data.set_joint_qvel(joint, np.zeros(6))
-    return env.refresh()
-
-
 _WORKER: dict = {}
 
 
-def _worker_state(policy_path: str, env_config: EnvConfig) -> tuple[BCPolicy, TaskEnv]:
+def worker_state(policy_path: str, env_config: EnvConfig) -> tuple[BCPolicy, TaskEnv]:
+    """The policy and environment of this (worker) process, loaded once and kept between episodes."""
     st = os.stat(policy_path)
     key = (policy_path, st.st_size, st.st_mtime_ns)  # workers outlive a call: a retrained file is reloaded
     if _WORKER.get("policy_key") != key:
@@ -87,40 +78,34 @@ def _worker_state(policy_path: str, env_config: EnvConfig) -> tuple[BCPolicy, Ta
 
 def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
     policy_path, policy_hash, config, seed = job
-    policy, env = _worker_state(policy_path, config.env_config)
+    policy, env = worker_state(policy_path, config.env_config)
     horizon = config.horizon or env.spec.horizon
     start = time.perf_counter()
     obs = env.reset(seed)
     disturbance = env.spec.disturbance(config.disturbance) if config.disturbance else None
-    noise_rng = np.random.default_rng([seed, 1])  # disturbance noise: seeded, independent of the env's rng
     keys = list(policy.config.obs_keys) + list(policy.config.image_keys)
     record = {k: [] for k in keys}
     frames, feats, actions, rewards, states, succ = [], [], [], [], [], []
     first_success = None
-    for t in range(horizon):
-        if disturbance is not None and disturbance.kind == "displace" and t == disturbance.start:
-            obs = displace(env, disturbance.joint, disturbance.offset)
+
+    def record_step(t, obs, action, h):
         states.append(env.get_state())
         for k in keys:
             record[k].append(obs[k])
         if config.record_frames:
             frames.append(env.frame())
-        action, h = policy.act(obs)
         feats.append(np.concatenate([h, action]).astype(np.float32))  # the policy's own action
-        executed = action
-        if disturbance is not None and disturbance.kind == "action_noise" and \
-                disturbance.start <= t < disturbance.start + disturbance.duration:
-            executed = action.copy()
-            executed[list(disturbance.dims)] += noise_rng.normal(0.0, disturbance.sigma, len(disturbance.dims))
-            executed = np.clip(executed, -1.0, 1.0)
-        obs, reward, success = env.step(executed)
+
+    def record_outcome(t, executed, reward, success):
+        nonlocal first_success
         actions.append(executed)
         rewards.append(reward)
         if success and first_success is None:
             first_success = t
         succ.append(first_success is not None)
-        if not config.fixed_length and first_success is not None and t >= first_success + config.post_success_steps:
-            break
+        return not config.fixed_length and first_success is not None and t >= first_success + config.post_success_steps
+
+    run_steps(env, policy, obs, disturbance, seed, horizon, before_action=record_step, after_step=record_outcome)
     n = len(actions)
     dones = np.zeros(n, dtype=np.int64)
     dones[-1] = 1
@@ -143,7 +128,7 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
             "condition": config.condition,
             "disturbance": config.disturbance or "",
             "disturbance_start": disturbance.start if disturbance else -1,
-            "action_dim": len(action),
+            "action_dim": env.action_dim,
             "seed": seed,
             "policy_hash": policy_hash,
             "sim": env.sim_path,  # the path taken: "reference" where the fast step does not apply
@@ -200,25 +185,3 @@ def episode_seconds(path: str | Path) -> list[float]:
     if recorded is not None:
         return list(recorded)
     return [float(ep.attrs.get("seconds", float("nan"))) for ep in read_dataset(path)]
-
-
-def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:
-    """Rollout file -> in-memory Rollouts (features, obs, frames, outcome, metadata)."""
-    extra = ("features", "success", "frames") if with_frames else ("features", "success")
-    out = []
-    for ep in read_dataset(path, extra_keys=extra):
-        first = int(ep.attrs.get("first_success_step", -1))
-        onset = int(ep.attrs.get("disturbance_start", -1))
-        out.append(Rollout(
-            features=ep.extra["features"],
-            success=bool(ep.attrs["success"]),
-            obs={k: v for k, v in ep.obs.items() if not k.endswith("_image")},
-            frames=ep.extra.get("frames"),
-            first_success_step=None if first < 0 else first,
-            action_dim=int(ep.attrs["action_dim"]),
-            condition=str(ep.attrs["condition"]),
-            disturbance_start=None if onset < 0 else onset,
-            seed=int(ep.attrs["seed"]),
-            meta={k: v for k, v in ep.attrs.items() if k not in ("num_samples", "first_success_step", *Rollout.TYPED)},
-        ))
-    return out

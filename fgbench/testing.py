@@ -84,8 +84,7 @@ def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int 
     `config`; returns the names of the checks it passed, raises ConformanceError listing those it
     failed. `steps` and `rollouts` size the synthetic sets (smaller for slow image detectors)."""
     from fgbench.parallel import one_torch_thread
-    from fgbench.protocols.detection import (DetectorOutputError, check_streaming, checked_scores,
-                                            first_disagreement)
+    from fgbench.protocols.common import DetectorOutputError, check_streaming, checked_scores, first_disagreement
 
     cls = get_detector(detector) if isinstance(detector, str) else detector
     name = cls.name or cls.__name__

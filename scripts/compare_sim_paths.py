@@ -41,8 +41,9 @@ def experts(tasks: list[str], n: int, workers: int) -> dict:
 
 
 def policies(tasks: list[str], n: int, workers: int) -> dict:
+    from fgbench.data import load_rollouts
     from fgbench.pipeline import ensure_policy
-    from fgbench.rollout import CollectConfig, collect, load_rollouts
+    from fgbench.rollout import CollectConfig, collect
 
     out = {}
     for task in tasks:

@@ -31,7 +31,7 @@ def synthetic_sets():
     import numpy as np
 
     from fgbench.data import Rollout
-    from fgbench.protocols.detection import RolloutSets
+    from fgbench.protocols.common import RolloutSets
 
     rng = np.random.default_rng(0)
 

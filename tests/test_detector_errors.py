@@ -8,8 +8,9 @@ from typer.testing import CliRunner
 
 from fgbench.detector import DETECTORS, Detector
 from fgbench.profile import PROFILES
-from fgbench.protocols import detection
-from fgbench.protocols.detection import DetectorOutputError, evaluate, evaluate_grid
+from fgbench.protocols import common, detection
+from fgbench.protocols.common import DetectorOutputError
+from fgbench.protocols.detection import evaluate, evaluate_grid
 
 
 class _Mean(Detector):
@@ -114,9 +115,9 @@ def test_run_goes_on_after_an_error_and_exits_1(registered, monkeypatch, tmp_pat
 
 
 def test_the_leaderboard_lists_an_error_as_not_scored():
-    from fgbench.leaderboard import _Cell
+    from fgbench.tables import Cell
 
-    cell = _Cell(pd.DataFrame([
+    cell = Cell(pd.DataFrame([
         {"detector": "knn", "seed": 0, "pool": "pooled", "metric": "auroc", "value": 0.9, "reason": ""},
         {"detector": "fit_raises", "seed": 0, "pool": "all", "metric": "error", "value": float("nan"),
          "reason": "RuntimeError: my fit is broken"},
@@ -130,10 +131,10 @@ def test_errors_are_read_once_per_evaluation_from_any_protocol_s_table(tmp_path)
            "value": float("nan"), "reason": "RuntimeError: boom"}
     timing = tmp_path / "timing.csv"  # one error row per case of the same evaluation
     pd.DataFrame([{**row, "seed": s, "case": c} for s in (0, 1) for c in ("shift", "slip")]).to_csv(timing, index=False)
-    assert detection.errors(timing, "lift", "low_dim", ["failguard"], seeds=[1]) == [("failguard", 1, "RuntimeError: boom")]
+    assert common.errors(timing, "lift", "low_dim", ["failguard"], seeds=[1]) == [("failguard", 1, "RuntimeError: boom")]
     ablation = tmp_path / "ablation.csv"
     pd.DataFrame([{**row, "seed": 0, "ablation": a} for a in ("full", "no_bce")]).to_csv(ablation, index=False)
-    assert [e[0] for e in detection.errors(ablation, "lift", "low_dim", ["failguard"])] == ["failguard (full)",
+    assert [e[0] for e in common.errors(ablation, "lift", "low_dim", ["failguard"])] == ["failguard (full)",
                                                                                             "failguard (no_bce)"]
 
 
@@ -141,7 +142,7 @@ def test_streaming_agreement_allows_float32_summation_order_only():
     """simplenet on square streamed -0.3455689 where its batch gave -0.3455838 (a float32 network,
     one row against a batch): the same numbers. A real difference is far larger."""
     batch = np.array([-0.34558379650115967, 2.0, 0.5])
-    assert detection.first_disagreement(np.array([-0.34556886553764343, 2.0, 0.5]), batch) is None
-    assert detection.first_disagreement(np.array([-0.34558379650115967, 2.0, 0.502]), batch) == 2
+    assert common.first_disagreement(np.array([-0.34556886553764343, 2.0, 0.5]), batch) is None
+    assert common.first_disagreement(np.array([-0.34558379650115967, 2.0, 0.502]), batch) == 2
     big = batch * 1e4  # the tolerance scales with the rollout's largest score
-    assert detection.first_disagreement(big + 0.5, big) is None and detection.first_disagreement(big + 5, big) == 0
+    assert common.first_disagreement(big + 0.5, big) is None and common.first_disagreement(big + 5, big) == 0

@@ -8,10 +8,11 @@ import pytest
 from typer.testing import CliRunner
 
 from fgbench import envs
-from fgbench.envs import EnvConfig, TaskEnv, default_sim
+from fgbench.envs import EnvConfig, TaskEnv
 from fgbench.errors import FgbenchError
 from fgbench.fastcontrol import FastStep, _osc_torques, _world_goal, unsupported_reason
 from fgbench.rollout import CollectConfig, rollout_path
+from fgbench.sim import default_sim
 
 TASKS = ["lift", "can", "square", "tool_hang", "transport"]
 RANDOM_STATES = 1000

@@ -139,9 +139,10 @@ def test_a_task_error_is_raised_as_its_own_type(ray_backend):
 def test_rollout_collection_is_identical_on_both_backends(ray_backend, tmp_path):
     """A real stage: the same seeded lift rollouts (features, actions, observations, frames,
     outcomes) whichever backend ran them."""
+    from fgbench.data import load_rollouts
     from fgbench.pipeline import policy_config
     from fgbench.policy import BCPolicy
-    from fgbench.rollout import CollectConfig, collect, load_rollouts
+    from fgbench.rollout import CollectConfig, collect
 
     torch.manual_seed(0)
     config = policy_config("lift", "low_dim")

@@ -5,13 +5,14 @@ import pytest
 import torch
 
 from fgbench import cache
+from fgbench.data import load_rollouts
 from fgbench.demos import DemoConfig, generate_demos, load_demos
 from fgbench.errors import FgbenchError
 from fgbench.hdf5io import validate
 from fgbench.pipeline import policy_config
 from fgbench.policy import BCPolicy, load_policy, train_policy
 from fgbench.provenance import cpu
-from fgbench.rollout import CollectConfig, collect, load_rollouts
+from fgbench.rollout import CollectConfig, collect
 
 KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
 

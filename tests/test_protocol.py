@@ -9,14 +9,14 @@ from fgbench.data import Rollout
 from fgbench.detector import get_detector
 from fgbench.envs import make_env
 from fgbench.protocols.detection import MIN_CLASS_COUNT, _pools
-from fgbench.rollout import displace
+from fgbench.taskspec import DisturbanceSpec
 
 
 def test_displacement_moves_the_object_and_refreshes_observations():
     with make_env("lift") as env:
         obs = env.reset(3)
         before = env.raw_obs["cube_pos"].copy()
-        fresh = displace(env, "cube_joint0", (0.0, 0.05, 0.0))
+        fresh = env.displace(DisturbanceSpec("push", "displace", 0, joint="cube_joint0", offset=(0.0, 0.05, 0.0)))
         np.testing.assert_allclose(env.raw_obs["cube_pos"], before + [0, 0.05, 0], atol=1e-9)
         np.testing.assert_allclose(fresh["object"][:3], before + [0, 0.05, 0], atol=1e-9)  # not stale
         assert not np.allclose(fresh["object"][:3], obs["object"][:3])
@@ -29,7 +29,8 @@ def disturbed(tmp_path_factory):
     from fgbench.demos import DemoConfig, generate_demos, load_demos
     from fgbench.pipeline import policy_config
     from fgbench.policy import train_policy
-    from fgbench.rollout import CollectConfig, collect, load_rollouts
+    from fgbench.data import load_rollouts
+    from fgbench.rollout import CollectConfig, collect
 
     tmp = tmp_path_factory.mktemp("disturbed")
     demos, _ = generate_demos(DemoConfig("lift", n=3), workers=1, out=tmp / "demos.hdf5")
@@ -176,13 +177,13 @@ def test_fit_version_sees_the_helper_modules_a_detector_imports(monkeypatch):
     image pipeline) must invalidate the fits that use them, and only those."""
     from pathlib import Path
 
-    from fgbench.protocols import detection as D
+    from fgbench.protocols import common as D
 
-    before = {d: D.fit_version(d) for d in ("deep_svdd", "anomalyclip", "mahalanobis")}
+    before = {d: D.fit_version(d) for d in ("deep_svdd", "anomalyclip", "random")}
     real_read = Path.read_text
     for helper, user in (("_features.py", "deep_svdd"), ("_vision.py", "anomalyclip")):
         edited = lambda self, *a, helper=helper, **k: real_read(self, *a, **k) + ("\n# edit" if self.name == helper else "")  # noqa
         monkeypatch.setattr(Path, "read_text", edited)
         assert D.fit_version(user) != before[user]
-        assert D.fit_version("mahalanobis") == before["mahalanobis"]  # distance.py imports neither
+        assert D.fit_version("random") == before["random"]  # sanity.py imports neither
         monkeypatch.setattr(Path, "read_text", real_read)

@@ -17,7 +17,8 @@ from fgbench.errors import FgbenchError
 from fgbench.hdf5io import Episode, write_dataset
 from fgbench.profile import PROFILES
 from fgbench.baselines.failguard.figures import noise_negatives
-from fgbench.report import build_report, detector_pickle, find_rollout_file
+from fgbench.report import build_report
+from fgbench.report.inputs import detector_pickle, find_rollout_file
 from fgbench.results import results_dir, upsert_rows
 
 TINY = {"hidden_dim": 16, "layers": 1, "heads": 2, "ffn_dim": 32, "window": 8, "steps": 20, "eval_every": 10,
@@ -49,7 +50,7 @@ def built(tmp_path_factory):
     """A cache and a results directory as `fgbench run --task lift --profile smoke` would leave them,
     on synthetic rollouts: rollout files, a fitted tiny FailGuard, score files, detection.csv."""
     from fgbench.protocols.detection import RESULT_KEY, RolloutSets, calibrated_detector, evaluate
-    from fgbench.rollout import load_rollouts
+    from fgbench.data import load_rollouts
 
     root = tmp_path_factory.mktemp("report")
     dirs = {"FGBENCH_CACHE": str(root / "cache"), "FGBENCH_RESULTS": str(root / "results")}

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from fgbench.baselines._features import InputStandardiser
+from fgbench.baselines.failguard.ablations import ABLATIONS
 from fgbench.baselines.failguard.net import FailGuardNet, infonce_loss, supcon_loss
 from fgbench.data import Frame, Rollout
 from fgbench.detector import Detector, register_detector
@@ -145,6 +146,7 @@ class _Trajectories:
 @register_detector("failguard")
 class FailGuard(Detector):
     consumes = "features"
+    ablations = ABLATIONS
 
     def __init__(self, seed: int = 0, **config):
         super().__init__(seed=seed, **config)

@@ -1,10 +1,6 @@
 """The detection protocol: every detector trained, calibrated and tested on the same rollouts.
 
-Rollout sets (seeded, cached, fixed-length by default so length carries no label):
-    train  in-domain rollouts; detectors fit on their successes (oracles also see the failures)
-    calib  in-domain rollouts; their successes set the alarm threshold (split conformal, level α)
-    test   `test_rollouts` per condition: every variant of the task, and every disturbance in-domain
-
+The rollout sets (train, calib, test) and the threshold tau are those of fgbench.protocols.common.
 Label = task failure (1) / success (0); a rollout's score is the max of its per-step scores.
 Pools: `pooled` (all test rollouts), `<cond>_vs_in_domain` (that condition's failures against
 in-domain successes: "did something change") and `<cond>_within` (failures against successes of
@@ -15,82 +11,28 @@ class are flagged insufficient and are not ranked.
 from __future__ import annotations
 
 import inspect
+import math
 import json
-import pickle
-import sys
-import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 
 from fgbench import cache, metrics as M
-from fgbench.data import Rollout
-from fgbench.detector import Detector, get_detector
+from fgbench.data import IN_DOMAIN, Rollout
+from fgbench.detector import get_detector
 from fgbench.errors import FgbenchError, one_line
 from fgbench.parallel import one_torch_thread, run_parallel
-from fgbench.pipeline import ensure_policy
 from fgbench.profile import Profile
-from fgbench.provenance import provenance
-from fgbench.results import results_dir, upsert_rows
-from fgbench.rollout import CollectConfig, collect, load_rollouts
-from fgbench.taskspec import IN_DOMAIN, get_task
+from fgbench.protocols import common
+from fgbench.protocols.base import Job, Protocol, register_protocol
+from fgbench.protocols.common import (ERROR_METRIC, RolloutSets, calibrated_detector, check_streaming,
+                                      checked_scores, collect_sets, fit_version, not_run_reason, scores_path)
+from fgbench.tables import Cell, fmt, is_sanity, table
 
-SEED_BASE = {"train": 10_000, "calib": 20_000, "test": 30_000}  # disjoint seed ranges per split
 MIN_CLASS_COUNT = 20
 PREFIX_QUANTILES = (0.25, 0.5, 0.75)
 LATENCY_STEPS = 100
 RESULT_KEY = ["task", "modality", "detector", "seed", "pool", "metric"]
-
-
-@dataclass
-class RolloutSets:
-    train: list[Rollout]
-    calib: list[Rollout]
-    test: list[Rollout]
-    files: dict[str, str]  # split/condition -> file hash
-    policy_path: str = ""  # the policy checkpoint the rollouts came from
-    skipped: dict[str, str] = field(default_factory=dict)  # test condition -> why it has no rollouts
-
-    @property
-    def conditions(self) -> list[str]:
-        return list(dict.fromkeys(r.condition for r in self.test))
-
-
-def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
-                 include_test: bool = True) -> RolloutSets:
-    """The train, calib and (unless include_test=False: the restart and timing protocols need only
-    a fitted, calibrated detector) test sets of (task, modality), collected or found in the cache."""
-    spec = get_task(task)
-    policy = ensure_policy(task, modality, n_demos=profile.demos, workers=workers,
-                           **profile.policy_config.get(modality, {}))
-    common = dict(fixed_length=True, horizon=profile.horizon.get(task),
-                  record_frames=profile.record_frames or modality == "image")
-    files, loaded = {}, {}
-    plan = [("train", IN_DOMAIN, None, profile.train_rollouts), ("calib", IN_DOMAIN, None, profile.calib_rollouts)]
-    skipped = {}
-    planned = {}  # (what a low-dim policy sees, disturbance) -> the condition that collects it
-    for c in spec.conditions if include_test else ():
-        variant, disturbance = spec.split_condition(c)
-        if modality == "low_dim" and not common["record_frames"]:
-            # Same seeds, same observations: a variant that differs from an earlier condition only in
-            # appearance would copy its rollouts and count each outcome twice in the pooled set.
-            same_as = planned.setdefault((spec.variant(variant).dynamics, disturbance), c)
-            if same_as != c:
-                skipped[c] = (f"differs from {same_as} only in appearance: a low_dim policy's rollouts are "
-                              f"identical to {same_as}'s (record_frames = true keeps it, for image detectors)")
-                continue
-        plan.append(("test", variant, disturbance, profile.test_rollouts))
-    for split, variant, disturbance, n in plan:
-        config = CollectConfig(task, modality, variant, n=n, seed=SEED_BASE[split], disturbance=disturbance, **common)
-        path = collect(policy, config, workers=workers)
-        key = split if split != "test" else f"test/{config.condition}"
-        files[key] = cache.file_hash(path)
-        loaded[key] = load_rollouts(path, with_frames=common["record_frames"])
-    test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
-    files["policy"] = cache.file_hash(policy)
-    return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped)
 
 
 def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
@@ -127,143 +69,10 @@ def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int],
     return out
 
 
-@dataclass
-class Calibrated:
-    """A detector fitted on the training rollouts, with its alarm threshold from the calibration successes."""
-
-    detector: Detector
-    threshold: M.Value  # tau: alarm when a step's score > tau
-    calib_scores: np.ndarray  # max score of each calibration success
-    fit_seconds: float
-    training_rollouts: int  # how many rollouts it was fitted on
-    path: Path | None = None  # the cached pickle (calibrated_detector), for worker processes
-
-
-def fit_and_calibrate(detector: str, seed: int, sets: RolloutSets, profile: Profile) -> Calibrated:
-    """Fit `detector` (seed `seed`, the profile's config) on the training successes (all training
-    rollouts for oracles) and set tau = the split-conformal threshold, at level `profile.alpha`, of the
-    calibration successes' max scores. The one definition of tau every protocol uses. One torch
-    thread, wherever it runs: a fit's floats then do not depend on --workers or on which protocol
-    fitted (and cached) it first."""
-    cls = get_detector(detector)
-    config = profile.detector_config.get(detector, {})
-    det = cls(seed=seed, **config)
-    train = sets.train if cls.traits(**config).needs_failures else [r for r in sets.train if r.success]
-    calib = [r for r in sets.calib if r.success]
-    with one_torch_thread():
-        start = time.perf_counter()
-        det.fit(train)
-        fit_seconds = time.perf_counter() - start
-        calib_max = M.trajectory_scores([checked_scores(detector, "score", r, det.score(r)) for r in calib])
-    tau = M.conformal_threshold(calib_max, profile.alpha)
-    return Calibrated(det, tau, calib_max, fit_seconds, len(train))
-
-
-def calibrated_detector(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
-                        force: bool = False) -> Calibrated:
-    """`fit_and_calibrate`, cached as a pickle under the training/calibration rollouts, policy,
-    detector config, seed, alpha and code version: detection, restart, timing and ablation runs
-    of the same detector share one fit, and restart workers load it from `path`."""
-    config = profile.detector_config.get(detector, {})
-    reason = get_detector(detector).unavailable_reason(**config)
-    if reason is not None:
-        raise FgbenchError(f"detector {detector!r} cannot run here: {reason}")
-    path = detector_path(task, modality, detector, seed, sets.files, config, profile.alpha)
-
-    def make(tmp: Path) -> None:
-        fitted = fit_and_calibrate(detector, seed, sets, profile)
-        payload = {"detector": fitted.detector, "threshold": fitted.threshold.value, "reason": fitted.threshold.reason,
-                   "calib_scores": np.asarray(fitted.calib_scores), "fit_seconds": fitted.fit_seconds,
-                   "training_rollouts": fitted.training_rollouts}
-        with open(tmp, "wb") as f:
-            pickle.dump(payload, f)
-
-    payload = load_detector_payload(cache.ensure(path, make, force=force))
-    return Calibrated(payload["detector"], M.Value(payload["threshold"], payload["reason"]), payload["calib_scores"],
-                      payload["fit_seconds"], payload["training_rollouts"], path)
-
-
-def detector_path(task: str, modality: str, detector: str, seed: int, files: dict[str, str], config: dict,
-                  alpha: float) -> Path:
-    """Where the fitted, calibrated detector of (task, modality, detector, seed) is cached: keyed by
-    the training/calibration rollouts and policy (`files`: RolloutSets.files), config, alpha and the
-    fit code's version. Read by calibrated_detector and `fgbench report`."""
-    inputs = {k: v for k, v in files.items() if k in ("train", "calib", "policy")}
-    return cache.artifact_path("detectors", f"{task}-{modality}-{detector}-s{seed}", inputs, config, alpha,
-                               fit_version(detector), suffix=".pkl")
-
-
-def load_detector_payload(path: str | Path) -> dict:
-    with open(path, "rb") as f:  # our own cache artifact, written by calibrated_detector
-        return pickle.load(f)
-
-
-class DetectorOutputError(FgbenchError):
-    """A detector returned scores the protocol cannot use; the message names the detector, the
-    rollout, the step and the fix."""
-
-
-# Streamed and batch scores of one rollout are the same numbers up to summation order: in float32
-# networks that is ~1e-5 of the activations' scale (measured: simplenet on square differed by
-# 1.5e-5 on scores of -0.35), so agreement is to 1e-4 of the rollout's largest score (at least 1).
-STREAM_TOLERANCE = 1e-4
-
-
-def first_disagreement(streamed: np.ndarray, batch: np.ndarray) -> int | None:
-    """The first step whose two scores differ beyond STREAM_TOLERANCE, or None."""
-    scale = max(1.0, float(np.max(np.abs(batch), initial=0.0)))
-    differ = np.flatnonzero(~np.isclose(streamed, batch, rtol=0.0, atol=STREAM_TOLERANCE * scale))
-    return int(differ[0]) if differ.size else None
-
-ERROR_METRIC = "error"  # the metric of the one row that stands for an evaluation that raised
-
-
-def _which(rollout: Rollout) -> str:
-    return f"rollout seed {'?' if rollout.seed is None else rollout.seed} ({rollout.condition})"
-
-
-def checked_scores(detector: str, method: str, rollout: Rollout, scores) -> np.ndarray:
-    """`scores`, the output of `<detector>.<method>` for `rollout`, as a float array, after
-    checking that it holds one finite score per step."""
-    where = f"the {len(rollout)}-step {_which(rollout)}"
-    try:
-        values = np.asarray(scores, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DetectorOutputError(f"{detector}.{method} returned {type(scores).__name__} for {where}, not numbers "
-                                  f"({exc}); return one float per step") from None
-    if values.shape != (len(rollout),):
-        raise DetectorOutputError(f"{detector}.{method} returned {values.shape[0] if values.ndim else 'a scalar'} "
-                                  f"score(s) of shape {values.shape} for {where}; return one score per step, shape "
-                                  f"({len(rollout)},)")
-    bad = np.flatnonzero(~np.isfinite(values))
-    if bad.size:
-        raise DetectorOutputError(f"{detector}.{method} returned {values[bad[0]]} at step {bad[0]} of {where} "
-                                  f"({bad.size} non-finite scores); scores must be finite numbers")
-    return values
-
-
-def check_streaming(detector: str, det: Detector, rollout: Rollout, batch: np.ndarray, steps: int) -> float:
-    """Stream the first `steps` steps of `rollout` through reset/step, check them against the
-    batch scores `det.score` gave, and return the milliseconds per streamed step."""
-    det.reset()
-    streamed = []
-    start = time.perf_counter()
-    for t in range(steps):
-        streamed.append(det.step(rollout.frame(t)))
-    ms = (time.perf_counter() - start) * 1000 / max(steps, 1)
-    streamed = np.asarray(streamed, dtype=np.float64)
-    t = first_disagreement(streamed, batch[:steps])
-    if t is not None:
-        raise DetectorOutputError(
-            f"{detector}: step() gave {streamed[t]!r} at step {t} of {_which(rollout)}, score() gave "
-            f"{batch[t]!r}; score(rollout) must equal streaming "
-            "it through reset() and step()")
-    return ms
-
-
 def _base_row(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> dict:
     config = profile.detector_config.get(detector, {})
-    return {"task": task, "modality": modality, "profile": profile.name, "detector": detector, "seed": seed,
+    return {"task": task, "modality": modality, "profile": profile.name, "detector": detector,
+            "detector_kind": get_detector(detector).traits(**config).kind, "seed": seed,
             "detector_config": json.dumps(config, sort_keys=True), "rollout_files": json.dumps(sets.files)}
 
 
@@ -277,15 +86,10 @@ def error_rows(detector: str, seed: int, sets: RolloutSets, profile: Profile, ta
 def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str,
              force: bool = False) -> list[dict]:
     """Fit one detector with one seed, score calib and test, and return tidy result rows."""
-    cls = get_detector(detector)
-    config = profile.detector_config.get(detector, {})
     base = _base_row(detector, seed, sets, profile, task, modality)
-    reason = cls.unavailable_reason(**config)
+    reason = not_run_reason(detector, profile, sets)
     if reason is not None:
         return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"), "reason": reason}]
-    if cls.traits(**config).consumes == "images" and any(r.frames is None for r in sets.train[:1] + sets.test[:1]):
-        return [{**base, "pool": "all", "metric": "not_run", "value": float("nan"),
-                 "reason": "reads camera frames, but these rollouts have none: set record_frames = true in the profile"}]
     fitted = calibrated_detector(detector, seed, sets, profile, task, modality, force=force)
     det, tau, fit_seconds = fitted.detector, fitted.threshold, fitted.fit_seconds
     calib = [r for r in sets.calib if r.success]
@@ -328,12 +132,6 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     return rows
 
 
-def scores_path(task: str, modality: str, detector: str, seed: int, files: dict[str, str]) -> Path:
-    """Where one evaluation's per-step test scores are cached (`files`: RolloutSets.files, as in the
-    results rows' rollout_files); written by _save_scores, read by `fgbench report`."""
-    return cache.artifact_path("scores", f"{task}-{modality}-{detector}-s{seed}", files, suffix=".npz")
-
-
 def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau) -> None:
     """Per-step test scores, for plots (score curves, restart figures)."""
     def make(tmp: Path) -> None:
@@ -346,49 +144,12 @@ def _save_scores(task, modality, detector, seed, sets: RolloutSets, scores, tau)
     cache.ensure(scores_path(task, modality, detector, seed, sets.files), make, force=True)
 
 
-def _detector_modules(cls: type) -> list[ModuleType]:
-    """The modules a detector's fit can depend on: those of its class and bases and, transitively,
-    every module of the same packages (fgbench, a plug-in's own) that they import, such as the
-    shared helpers in baselines/_features.py. Third-party libraries are versioned by provenance."""
-    def top(name: str) -> str:
-        return name.split(".")[0]
-
-    roots = [sys.modules[c.__module__] for c in cls.__mro__ if c.__module__ in sys.modules]
-    packages = {top(m.__name__) for m in roots} - set(sys.stdlib_module_names) - {"builtins"}
-    seen: dict[str, ModuleType] = {}
-    todo = [m for m in roots if top(m.__name__) in packages]
-    while todo:
-        module = todo.pop()
-        if module.__name__ in seen:
-            continue
-        seen[module.__name__] = module
-        for value in vars(module).values():
-            name = value.__name__ if isinstance(value, ModuleType) else getattr(value, "__module__", None)
-            if isinstance(name, str) and top(name) in packages and name in sys.modules and name not in seen:
-                todo.append(sys.modules[name])
-    return [seen[name] for name in sorted(seen)]
-
-
-def _detector_sources(detector: str) -> list[str]:
-    """Source of every module `_detector_modules` finds for a detector, in name order."""
-    files = [inspect.getsourcefile(m) for m in _detector_modules(get_detector(detector))]
-    return [Path(f).read_text() for f in files if f is not None]
-
-
-def fit_version(detector: str) -> str:
-    """Hash of the source a fitted, calibrated detector depends on: its class modules, the fit and
-    calibration functions and the metrics they use. Scoring or metric changes elsewhere in this
-    protocol then rescore cached fits instead of refitting them."""
-    fit_code = [inspect.getsource(fn) for fn in (fit_and_calibrate, calibrated_detector, M.trajectory_scores,
-                                                  M.conformal_threshold)]
-    return cache.config_hash(_detector_sources(detector), fit_code)
-
-
 def code_version(detector: str) -> str:
-    """Hash of the source that decides a detector's result rows: its fit version, this protocol
-    and the metrics. Part of every evaluation's cache key, so editing a detector or the protocol
-    re-evaluates it instead of reusing rows under the new commit's name."""
-    return cache.config_hash(fit_version(detector), Path(__file__).read_text(), Path(inspect.getsourcefile(M)).read_text())
+    """Hash of the source that decides a detector's result rows: its fit version, this protocol,
+    what protocols share and the metrics. Part of every evaluation's cache key, so editing a
+    detector or the protocol re-evaluates it instead of reusing rows under the new commit's name."""
+    return cache.config_hash(fit_version(detector), Path(__file__).read_text(),
+                             *(Path(inspect.getsourcefile(m)).read_text() for m in (common, M)))
 
 
 def evaluation_path(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> Path:
@@ -461,6 +222,10 @@ def evaluate_grid(task: str, modality: str, sets: RolloutSets, jobs: list[tuple[
 def run_detection(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
                   workers: int | None = None, log=print, force: bool = False) -> Path:
     """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV."""
+    from fgbench.provenance import provenance
+    from fgbench.results import results_dir, upsert_rows
+    from fgbench.taskspec import get_task
+
     spec = get_task(task)
     spec.modality(modality)
     for d in detectors:
@@ -473,21 +238,6 @@ def run_detection(task: str, modality: str, detectors: list[str], profile: Profi
     for rows in evaluate_grid(task, modality, sets, jobs, workers=workers, log=log, force=force):
         upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
     return out
-
-
-def errors(path: Path, task: str, modality: str, detectors: list[str],
-           seeds: list[int] | None = None) -> list[tuple[str, int, str]]:
-    """(detector, seed, message) of each evaluation of `detectors` (and `seeds`, None: any) in the
-    cell whose row in the table at `path` (any protocol's results) is an `error`, once each; in the
-    ablation table the detector is named with its ablation, `failguard (no_bce)`."""
-    import pandas as pd
-
-    df = pd.read_csv(path)
-    df = df[(df.task == task) & (df.modality == modality) & df.detector.isin(detectors) & (df.metric == ERROR_METRIC)]
-    if seeds is not None:
-        df = df[df.seed.isin(seeds)]
-    named = df.detector + (" (" + df.ablation.astype(str) + ")" if "ablation" in df.columns else "")
-    return list(dict.fromkeys((name, int(r.seed), str(r.reason)) for name, r in zip(named, df.itertuples())))
 
 
 def summary(path: Path, task: str, modality: str, detectors: list[str], pool: str = "pooled") -> list[dict]:
@@ -512,3 +262,150 @@ def summary(path: Path, task: str, modality: str, detectors: list[str], pool: st
         out.append(row)
     return out
 
+
+def summary_table(rows: list[dict], title: str):
+    """`summary` as a rich table: AUROC and AUPRC mean ± std over seeds, or why not scored."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    def value(mean_std) -> str:
+        mean, std = mean_std
+        if mean != mean:  # NaN: no score
+            return ""
+        return f"{mean:.3f}" + (f" ± {std:.3f}" if std == std else "")
+
+    out = Table(title=title, title_justify="left")
+    for col in ("detector", "AUROC", "AUPRC", "seeds", "status"):
+        out.add_column(col, overflow="fold")
+    for r in rows:
+        status = r["status"] if len(r["status"]) <= 90 else r["status"][:87] + "..."
+        out.add_row(r["detector"], value(r["auroc"]), value(r["auprc"]), str(r["seeds"]), escape(status))
+    return out
+
+
+@register_protocol
+class Detection(Protocol):
+    name = "detection"
+    result_key = RESULT_KEY
+    order = 0
+
+    def jobs(self, profile: Profile, detectors: list[str] | None = None, seeds: list[int] | None = None) -> list[Job]:
+        detectors = tuple(detectors or profile.detectors)
+        seeds = tuple(range(profile.detector_seeds) if seeds is None else seeds)
+        return [Job(self.name, task, modality, detectors, seeds)
+                for modality in ("low_dim", "image") for task in profile.tasks(modality)]
+
+    def run(self, job: Job, profile: Profile, workers: int | None = None, log=print, force: bool = False) -> Path:
+        return run_detection(job.task, job.modality, list(job.detectors), profile, seeds=list(job.seeds),
+                             workers=workers, log=log, force=force)
+
+    def summary(self, path: Path, job: Job):
+        return summary_table(summary(path, job.task, job.modality, list(job.detectors)),
+                             f"{job.task} / {job.modality}: pooled test set  -> {path}")
+
+    def section(self, df, ref: dict, profile: str) -> list[str]:
+        return _detection_section(df, ref)
+
+
+# -- the leaderboard section --------------------------------------------------------------------
+def _detection_section(df, ref: dict) -> list[str]:
+    out = ["## Detection", ""]
+    cells = df[["task", "modality"]].drop_duplicates().sort_values(["modality", "task"]).values.tolist()
+    out += _overview(df, cells, ref)
+    for task, modality in cells:
+        cell = Cell(df[(df.task == task) & (df.modality == modality)])
+        out += _detection_cell(task, modality, cell, ref.get("detection", {}).get(modality, {}).get(task, {}))
+    return out
+
+
+def _overview(df, cells: list, ref: dict) -> list[str]:
+    """Pooled AUROC of every detector in every cell, the paper's value in brackets."""
+    detectors = list(dict.fromkeys(df[~df.metric.isin(["not_run", "error"])].detector))
+    header = ["detector"] + [f"{t} / {m}" for t, m in cells]
+    rows = []
+    for d in detectors:
+        row = [d + (" *(sanity)*" if is_sanity(d, df) else "")]
+        for t, m in cells:
+            cell = Cell(df[(df.task == t) & (df.modality == m)])
+            mean, std, _ = cell.stat(d, "pooled", "auroc")
+            paper = ref.get("detection", {}).get(m, {}).get(t, {}).get(d, {}).get("auroc")
+            text = fmt(mean, std)
+            if text != "–" and cell.best(cell.keys(), "pooled", "auroc") == d and not cell.insufficient("pooled"):
+                text = f"**{text}**"
+            if paper is not None:
+                text += f" (paper {paper:.3f})"
+            row.append(text)
+        rows.append(row)
+    return ["### Overview: pooled test-set AUROC (mean ± std over detector seeds; paper's value in brackets)", "",
+            *table(header, rows), ""]
+
+
+def _detection_cell(task: str, modality: str, cell: Cell, paper: dict) -> list[str]:
+    out = [f"### {task} / {modality}", ""]
+    counts = cell.counts("pooled")
+    keys = cell.keys()
+    if counts:
+        n_fail, n_success, insufficient = counts
+        prev = n_fail / (n_fail + n_success)
+        flag = " — **insufficient: not ranked**" if insufficient else ""
+        out += [f"Pooled test set: {n_fail} failures, {n_success} successes; prevalence {prev:.3f} "
+                f"(= the AUPRC of a detector that knows nothing; chance AUROC 0.5){flag}.", ""]
+    warmup = cell.stat(keys[0], "all", "warmup_steps")[0] if keys else math.nan
+    if not math.isnan(warmup):
+        out += [f"Warm-up diagnostics (not the ranking): *AUROC after warm-up* leaves the first {warmup:.0f} steps "
+                f"out of each rollout's max; *max in warm-up* is the fraction of test rollouts whose max falls in "
+                f"them. A large gap between the two AUROCs means the start of an episode, not what follows, "
+                f"decides the score.", ""]
+    best = {m: (None if cell.insufficient("pooled") else cell.best(keys, "pooled", m)) for m in ("auroc", "auprc")}
+    header = ["detector", "AUROC", "AUPRC", "TPR@5%FPR", "FPR@τ", "TPR@τ", "bal. acc@τ", "first alarm (frac.)",
+              "prefix AUROC (median success time)", "AUROC after warm-up", "max in warm-up", "OoD-success false alarms",
+              "ms/step", "paper AUROC / AUPRC"]
+    rows = []
+    for k in keys:
+        row = [k + (" *(sanity)*" if cell.is_sanity(k) else "")]
+        for m in ("auroc", "auprc"):
+            text = fmt(*cell.stat(k, "pooled", m)[:2])
+            row.append(f"**{text}**" if best[m] == k and text != "–" else text)
+        for m in ("tpr_at_fpr_5", "fpr", "tpr", "balanced_accuracy", "detection_fraction", "prefix_auroc_q50",
+                  "auroc_after_warmup", "max_in_warmup_fraction", "ood_success_false_alarm_rate"):
+            row.append(fmt(cell.stat(k, "pooled", m)[0], digits=2))
+        row.append(fmt(cell.stat(k, "all", "step_latency_ms")[0], digits=2))
+        p = paper.get(k)
+        row.append(f"{p['auroc']:.3f} / {p['auprc']:.3f}" if p else "")
+        rows.append(row)
+    out += table(header, rows) + [""]
+    out += _condition_table(cell, keys)
+    skipped = cell.df[cell.df.metric == "condition_skipped"].drop_duplicates("pool")
+    if not skipped.empty:
+        out += ["Conditions without test rollouts here:", ""]
+        out += [f"- `{r.pool.removesuffix('_within')}`: {r.reason}" for r in skipped.itertuples()] + [""]
+    not_run = cell.not_run()
+    if not_run:
+        out += ["Not run:", ""] + [f"- `{k}`: {why}" for k, why in not_run.items()] + [""]
+    return out
+
+
+def _condition_table(cell: Cell, keys: list[str]) -> list[str]:
+    """AUROC per failure source: its failures against in-domain successes, and within the condition."""
+    pools = [p for p in dict.fromkeys(cell.df.pool) if p.endswith("_vs_in_domain") or p.endswith("_within")]
+    if not pools:
+        return []
+    header = ["pool", "failures / successes"] + keys
+    rows = []
+    for pool in sorted(pools):
+        c = cell.counts(pool)
+        if c is None:
+            continue
+        n_fail, n_success, insufficient = c
+        row = [pool, f"{n_fail} / {n_success}"]
+        if insufficient:
+            row += ["insufficient"] * len(keys)
+        else:
+            best = cell.best(keys, pool, "auroc")
+            for k in keys:
+                text = fmt(cell.stat(k, pool, "auroc")[0])
+                row.append(f"**{text}**" if k == best and text != "–" else text)
+        rows.append(row)
+    return ["AUROC per failure source (`_vs_in_domain`: that condition's failures against in-domain "
+            "successes; `_within`: failures against successes of the same condition). Pools with fewer "
+            f"than {MIN_CLASS_COUNT} of either class read *insufficient*.", "", *table(header, rows), ""]

@@ -32,17 +32,22 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Protocol, Sequence
+import typing
+from typing import Sequence
 
 import numpy as np
 
 from fgbench import cache, metrics as M
-from fgbench.protocols.detection import ERROR_METRIC, calibrated_detector, load_detector_payload  # noqa: F401 (workers, tests)
 from fgbench.cache import atomic_path
 from fgbench.data import Frame
-from fgbench.envs import sim_key
+from fgbench.episode import EpisodeEnv, EpisodePolicy, run_steps
 from fgbench.errors import FgbenchError, one_line
 from fgbench.profile import Profile
+from fgbench.protocols.base import Job, Protocol, register_protocol
+from fgbench.protocols.common import (ERROR_METRIC, calibrated_detector, collect_sets, load_detector_payload,
+                                      not_run_reason)
+from fgbench.sim import sim_key
+from fgbench.tables import metric_table, table
 from fgbench.taskspec import DisturbanceSpec, get_task
 
 SETTINGS = ("paper", "strict")
@@ -59,48 +64,24 @@ MONITOR_METRICS = ("success_rate_with_monitor", "improvement", "mean_attempts", 
 
 
 # -- the interfaces the attempt loop needs ----------------------------------------------------------
-class AttemptEnv(Protocol):
+class AttemptEnv(EpisodeEnv, typing.Protocol):  # fgbench.envs.TaskEnv is one
     def reset(self, seed: int) -> dict: ...
-    def step(self, action: np.ndarray) -> tuple[dict, float, bool]: ...
-    def displace(self, disturbance: DisturbanceSpec) -> dict: ...  # apply a "displace" disturbance now
     def frame(self) -> np.ndarray | None: ...
 
 
-class AttemptPolicy(Protocol):
-    def act(self, obs: dict) -> tuple[np.ndarray, np.ndarray]: ...  # -> (action, h)
+AttemptPolicy = EpisodePolicy
 
 
-class Monitor(Protocol):
+class Monitor(typing.Protocol):
     def reset(self) -> None: ...
     def step(self, frame: Frame) -> float: ...
-
-
-class TaskEnvAdapter:
-    """A `TaskEnv` seen through `AttemptEnv` (displacement as `fgbench.rollout.displace` does it)."""
-
-    def __init__(self, env):
-        self.env = env
-
-    def reset(self, seed: int) -> dict:
-        return self.env.reset(seed)
-
-    def step(self, action):
-        return self.env.step(action)
-
-    def displace(self, disturbance: DisturbanceSpec) -> dict:
-        from fgbench.rollout import displace
-
-        return displace(self.env, disturbance.joint, disturbance.offset)
-
-    def frame(self):
-        return self.env.frame()
 
 
 # -- seeded plans ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class AttemptPlan:
     index: int  # 0 = the first attempt, k = after k restarts
-    env_seed: int  # the reset's seed; the action noise is seeded by it too (as in fgbench.rollout)
+    env_seed: int  # the reset's seed; the action noise is seeded by it too (fgbench.episode.noise_rng)
     disturbance: DisturbanceSpec | None
 
 
@@ -159,48 +140,43 @@ class AttemptResult:
 
 def run_attempt(env: AttemptEnv, policy: AttemptPolicy, monitor: Monitor | None, plan: AttemptPlan, horizon: int,
                 tau: float, stop: bool = True, with_image: bool = False) -> AttemptResult:
-    """Run one attempt: reset with the plan's seed, apply its disturbance at its step, score each step
-    with the monitor, stop at the first score > tau (if `stop`), at success, or at the horizon.
-
-    Per step t, as `fgbench.rollout.run_policy_episode` records it: a displacement due at t happens
-    first (observations refreshed), then the policy acts on the observation, the monitor scores the
-    frame (features [h, a], obs, image), and only then is the (possibly noisy) action executed, so a
-    stopped attempt never executes the action that raised the alarm.
-    """
+    """Run one attempt: reset with the plan's seed and run the episode loop (fgbench.episode, the
+    one rollout collection runs) with the plan's disturbance; the monitor scores each step's frame
+    (features [h, a], obs, image) before its action is executed, so a stopped attempt (first score
+    > tau, if `stop`) never executes the action that raised the alarm. It also ends at success or
+    at the horizon."""
     start = time.perf_counter()
     obs = env.reset(plan.env_seed)
     if monitor is not None:
         monitor.reset()
-    d = plan.disturbance
-    noise_rng = np.random.default_rng([plan.env_seed, 1])  # as fgbench.rollout seeds its action noise
     scores: list[float] = []
-    stopped, stop_step, first_success, steps = False, -1, -1, 0
-    for t in range(horizon):
-        if d is not None and d.kind == "displace" and t == d.start:
-            obs = env.displace(d)
-        action, h = policy.act(obs)
-        if monitor is not None:
-            features = np.concatenate([np.asarray(h).ravel(), np.asarray(action).ravel()]).astype(np.float32)
-            frame = Frame(t=t, features=features,
-                          obs={k: v for k, v in obs.items() if not k.endswith("_image")},
-                          image=env.frame() if with_image else None)
-            s = float(monitor.step(frame))
-            scores.append(s)
-            if stop and s > tau:
-                stopped, stop_step = True, t
-                break
-        executed = action
-        if d is not None and d.kind == "action_noise" and d.start <= t < d.start + d.duration:
-            executed = np.array(action, dtype=np.float64, copy=True)
-            executed[list(d.dims)] += noise_rng.normal(0.0, d.sigma, len(d.dims))
-            executed = np.clip(executed, -1.0, 1.0)
-        obs, _, success = env.step(executed)
-        steps += 1
+    stop_step, first_success = -1, -1
+
+    def score(t, obs, action, h):
+        nonlocal stop_step
+        if monitor is None:
+            return False
+        features = np.concatenate([np.asarray(h).ravel(), np.asarray(action).ravel()]).astype(np.float32)
+        frame = Frame(t=t, features=features, obs={k: v for k, v in obs.items() if not k.endswith("_image")},
+                      image=env.frame() if with_image else None)
+        s = float(monitor.step(frame))
+        scores.append(s)
+        if stop and s > tau:
+            stop_step = t
+            return True
+        return False
+
+    def until_success(t, executed, reward, success):
+        nonlocal first_success
         if success:
             first_success = t
-            break
+        return success
+
+    steps = run_steps(env, policy, obs, plan.disturbance, plan.env_seed, horizon, before_action=score,
+                      after_step=until_success)
+    d = plan.disturbance
     return AttemptResult(index=plan.index, env_seed=plan.env_seed, disturbance=d.name if d else "",
-                         onset=d.start if d else -1, stopped=stopped, stop_step=stop_step,
+                         onset=d.start if d else -1, stopped=stop_step >= 0, stop_step=stop_step,
                          success=first_success >= 0, first_success_step=first_success, steps=steps, scores=scores,
                          seconds=time.perf_counter() - start)
 
@@ -309,9 +285,9 @@ _DETECTORS: dict[tuple, object] = {}
 def restart_job(job: RestartJob) -> list[dict]:
     """One episode (in every requested setting) in a worker: policy, env and detector are cached per process."""
     from fgbench.envs import EnvConfig
-    from fgbench.rollout import _worker_state
+    from fgbench.rollout import worker_state
 
-    policy, env = _worker_state(job.policy_path, EnvConfig(job.task, "in_domain", job.modality,
+    policy, env = worker_state(job.policy_path, EnvConfig(job.task, "in_domain", job.modality,
                                                            record_frames=job.with_image))
     key = (job.detector_path, Path(job.detector_path).stat().st_mtime_ns)
     if key not in _DETECTORS:
@@ -319,7 +295,7 @@ def restart_job(job: RestartJob) -> list[dict]:
     monitor = _DETECTORS[key]
     disturbances = list(env.spec.disturbances.values())
     memo: dict = {}
-    return [run_episode(TaskEnvAdapter(env), policy, monitor, job.episode_seed, disturbances, job.tau, job.horizon,
+    return [run_episode(env, policy, monitor, job.episode_seed, disturbances, job.tau, job.horizon,
                         setting=s, p=job.p, max_restarts=job.max_restarts, with_image=job.with_image, memo=memo)
             for s in job.settings]
 
@@ -410,7 +386,6 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
     caches per-episode detail, and draws one restarted episode per detector."""
     from fgbench.detector import get_detector
     from fgbench.parallel import run_parallel
-    from fgbench.protocols.detection import collect_sets
     from fgbench.provenance import provenance
     from fgbench.results import results_dir, upsert_rows
 
@@ -446,7 +421,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
                     "detector_config": json.dumps(config, sort_keys=True),
                     "rollout_files": json.dumps({k: v for k, v in sets.files.items()
                                                  if k in ("train", "calib", "policy")})}
-            reason = cls.unavailable_reason(**config)
+            reason = not_run_reason(detector, profile)
             if reason is not None:
                 log(f"{detector}: not run ({reason})")
                 upsert_rows(out, [{**base, "setting": s, "pool": "all", "metric": "not_run", "value": float("nan"),
@@ -519,3 +494,48 @@ def summary(path: Path, task: str, modality: str):
     df = df[(df.task == task) & (df.modality == modality) & (df["pool"] == "all") & df.metric.isin(metrics)]
     table = df.groupby(["detector", "setting", "metric"])["value"].mean().unstack("metric")
     return table[[m for m in metrics if m in table.columns]]
+
+
+@register_protocol
+class Restart(Protocol):
+    name = "restart"
+    result_key = RESULT_KEY
+    order = 20
+
+    def jobs(self, profile: Profile, detectors: list[str] | None = None, seeds: list[int] | None = None) -> list[Job]:
+        # its own detectors and seeds (each seed runs its own episodes): the command line's --detector
+        # choice is for detection and timing
+        seeds = tuple(seeds or range(profile.restart_seeds))
+        return [Job(self.name, t, m, tuple(profile.restart_detectors), seeds)
+                for t, m in profile.cells(profile.restart_cells)]
+
+    def run(self, job: Job, profile: Profile, workers: int | None = None, log=print, force: bool = False) -> Path:
+        return run_restart(job.task, job.modality, list(job.detectors), profile, seeds=list(job.seeds),
+                           workers=workers, log=log, force=force, **job.options)
+
+    def summary(self, path: Path, job: Job):
+        return (f"{job.task} / {job.modality} restart (mean over seeds)  -> {path}\n"
+                + summary(path, job.task, job.modality).round(3).to_string())
+
+    def section(self, df, ref: dict, profile: str) -> list[str]:
+        return _restart_section(df, ref, profile)
+
+
+RESTART_METRICS = {"success_rate_no_monitor": "success, no monitor", "success_rate_with_monitor": "with monitor",
+                   "improvement": "improvement", "mean_attempts": "mean attempts", "stop_rate": "stop rate",
+                   "false_stop_rate": "false stops / stops", "wall_seconds": "wall s"}
+
+
+def _restart_section(df, ref: dict, profile: str) -> list[str]:
+    out = ["## Restart (the paper's Table 2)", "",
+           "An alarm (score > τ) stops the attempt, the scene is reset and the policy starts again, at most twice. "
+           "A false stop is a stopped attempt whose unstopped replay (same seed) succeeds. `paper`: a disturbance "
+           "does not recur after a reset (the headline); `strict`: every attempt draws its own. Mean over detector "
+           f"seeds; every row in `results/{profile}/restart.csv`, figures in `results/{profile}/figures/`.", ""]
+    out += metric_table(df[df.pool == "all"], ["task", "modality", "detector", "setting"], RESTART_METRICS)
+    paper = ref.get("restart", {})
+    rows = [[t, m, f"{v['original']:.3f}", f"{v['with_restart']:.3f}"] for m, tasks in paper.items()
+            for t, v in tasks.items()]
+    out += ["The paper's Table 2 (FailGuard, image policies):", "",
+            *table(["task", "modality", "success, no monitor", "with monitor"], rows), ""]
+    return out

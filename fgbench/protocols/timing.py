@@ -14,10 +14,10 @@ shift injected at a known step, and whether its score comes back down after a tr
             (`recover_within` column). A monitor that stays above tau after a recovered slip would
             stop a run that was going to succeed.
 
-tau is the detection protocol's (`detection.fit_and_calibrate`, shared through the restart
-protocol's cached fitted detectors). The rollouts are the detection protocol's test rollouts of
-those conditions (same collection config, so the cache is shared), scored offline with
-`detector.score(rollout)`, which equals streaming by the Detector contract.
+tau is the one every protocol uses (`common.calibrated_detector`: the same cached fit as the
+detection protocol's). The rollouts are the detection protocol's test rollouts of those conditions
+(`common.collection_config`, so the cache is shared), scored offline with `detector.score(rollout)`,
+which equals streaming by the Detector contract.
 """
 
 from __future__ import annotations
@@ -29,11 +29,16 @@ from typing import Sequence
 
 import numpy as np
 
-from fgbench import cache, metrics as M
+from fgbench import metrics as M
 from fgbench.cache import atomic_path
+from fgbench.data import IN_DOMAIN
 from fgbench.errors import FgbenchError, one_line
 from fgbench.profile import Profile
-from fgbench.taskspec import IN_DOMAIN, get_task
+from fgbench.protocols.base import Job, Protocol, register_protocol
+from fgbench.protocols.common import (ERROR_METRIC, calibrated_detector, checked_scores, collect_condition,
+                                      collect_sets, collection_config, not_run_reason)
+from fgbench.tables import metric_table
+from fgbench.taskspec import get_task
 
 RESULT_KEY = ["task", "modality", "detector", "seed", "case", "pool", "metric"]
 RECOVER_WITHIN = 20  # steps after a slip ends within which the score should settle below tau
@@ -228,10 +233,8 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
     """Score shifted and slipped rollouts with every detector x seed; upsert results/<profile>/timing.csv
     and draw results/<profile>/figures/timing_<task>_<modality>.png (first seed)."""
     from fgbench.detector import get_detector
-    from fgbench.protocols.detection import ERROR_METRIC, SEED_BASE, collect_sets
     from fgbench.provenance import provenance
     from fgbench.results import results_dir, upsert_rows
-    from fgbench.rollout import CollectConfig, collect, load_rollouts
 
     spec = get_task(task)
     spec.modality(modality)
@@ -245,21 +248,14 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
         get_detector(det)
     seeds = list(range(profile.detector_seeds)) if seeds is None else list(seeds)
     sets = collect_sets(task, modality, profile, workers=workers, include_test=False)
-    frames = profile.record_frames or modality == "image"
-    # the detection protocol's test rollouts of these conditions (the same config: a shared cache)
-    common = dict(fixed_length=True, horizon=profile.horizon.get(task), record_frames=frames)
-    n = profile.test_rollouts if n is None else int(n)
     rollouts, files = {}, {}
-    for case, d in cases.items():
-        config = CollectConfig(task, modality, IN_DOMAIN, n=n, seed=SEED_BASE["test"], disturbance=d.name, **common)
-        path = collect(sets.policy_path, config, workers=workers)
-        files[case] = cache.file_hash(path)
-        rollouts[case] = load_rollouts(path, with_frames=frames)
+    for case, d in cases.items():  # the detection protocol's test rollouts of these conditions
+        config = collection_config(task, modality, profile, "test", IN_DOMAIN, d.name, n=n)
+        rollouts[case], files[case] = collect_condition(sets.policy_path, config, workers)
     out = results_dir() / profile.name / "timing.csv"
     prov = provenance()
     panels: dict[str, dict] = {}
     for detector in detectors:
-        cls = get_detector(detector)
         config = profile.detector_config.get(detector, {})
         for seed in seeds:
             base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector, "seed": seed,
@@ -267,7 +263,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                     "detector_config": json.dumps(config, sort_keys=True),
                     "rollout_files": json.dumps({**{k: v for k, v in sets.files.items()
                                                    if k in ("train", "calib", "policy")}, **files}, sort_keys=True)}
-            reason = cls.unavailable_reason(**config)
+            reason = not_run_reason(detector, profile)
             if reason is not None:
                 log(f"{detector}: not run ({reason})")
                 upsert_rows(out, [{**base, "case": c, "disturbance": d.name, "pool": "all", "metric": "not_run",
@@ -297,8 +293,6 @@ def _timing_rows(detector: str, seed: int, sets, profile: Profile, task: str, mo
                  rollouts: dict, base: dict, within: int) -> tuple[list[dict], dict]:
     """One (detector, seed): its fitted, calibrated detector scores each case's rollouts. Returns the
     result rows and the figure panels of each case."""
-    from fgbench.protocols.detection import calibrated_detector, checked_scores
-
     fitted = calibrated_detector(detector, seed, sets, profile, task, modality)
     det, tau = fitted.detector, fitted.threshold
     rows, panels = [], {}
@@ -327,3 +321,42 @@ def summary(path: Path, task: str, modality: str):
     df = df[((df.case == "shift") & (df["pool"] == "failed")) | ((df.case == "slip") & (df["pool"] == "recovered"))]
     table = df.groupby(["detector", "case", "pool", "metric"])["value"].mean().unstack("metric")
     return table[[m for m in metrics if m in table.columns]]
+
+
+@register_protocol
+class Timing(Protocol):
+    name = "timing"
+    result_key = RESULT_KEY
+    order = 30
+
+    def jobs(self, profile: Profile, detectors: list[str] | None = None, seeds: list[int] | None = None) -> list[Job]:
+        detectors = tuple(detectors or profile.detectors)
+        seeds = tuple(range(profile.detector_seeds) if seeds is None else seeds)
+        return [Job(self.name, t, m, detectors, seeds) for t, m in profile.cells(profile.timing_cells)]
+
+    def run(self, job: Job, profile: Profile, workers: int | None = None, log=print, force: bool = False) -> Path:
+        return run_timing(job.task, job.modality, list(job.detectors), profile, seeds=list(job.seeds),
+                          workers=workers, log=log, **job.options)
+
+    def summary(self, path: Path, job: Job):
+        return (f"{job.task} / {job.modality} timing (shift: failed rollouts; slip: recovered ones)  -> {path}\n"
+                + summary(path, job.task, job.modality).round(3).to_string())
+
+    def section(self, df, ref: dict, profile: str) -> list[str]:
+        return _timing_section(df, profile)
+
+
+def _timing_section(df, profile: str) -> list[str]:
+    out = ["## Timing (the paper's Figure 3)", "",
+           "`shift`: an object displaced at a fixed step; delay = first alarm at or after it, over the rollouts "
+           "that then fail. `slip`: brief action noise; the share of rollouts that still succeed whose score "
+           f"returns below τ. Mean over detector seeds; figures in `results/{profile}/figures/`.", ""]
+    shift = df[(df.case == "shift") & (df.pool == "failed")]
+    out += metric_table(shift, ["task", "modality", "detector"],
+                         {"rollouts": "failed rollouts", "detected_fraction": "detected", "median_delay_steps":
+                          "median delay (steps)", "pre_onset_alarm_fraction": "alarm before onset"})
+    slip = df[(df.case == "slip") & (df.pool == "recovered")]
+    if not slip.empty:
+        out += metric_table(slip, ["task", "modality", "detector"],
+                             {"rollouts": "recovered rollouts", "returns_below_tau_within_n": "score back below τ"})
+    return out

@@ -18,7 +18,6 @@ the page says which command makes them. The tables are the leaderboard's (fgbenc
 
 from __future__ import annotations
 
-import html
 import json
 import math
 import os
@@ -32,8 +31,10 @@ from fgbench import cache
 from fgbench.cache import atomic_path
 from fgbench.errors import FgbenchError
 from fgbench.figures import FigureContext, FigureEntry
-from fgbench.figures import new_figure as _figure
-from fgbench.figures import save_png as _save
+from fgbench.report.inputs import ScoreSet, _run_hint, detector_pickle, find_rollout_file, load_scores
+from fgbench.report.page import _markdown_html, _page, _slug
+from fgbench.report.plots import plot_roc_pr, plot_score_curves
+from fgbench.tables import is_sanity
 
 
 @dataclass
@@ -49,168 +50,6 @@ class Report:
     @property
     def missing(self) -> list[FigureEntry]:
         return [f for fs in self.figures.values() for f in fs if not f.file]
-
-
-@dataclass
-class ScoreSet:
-    """The per-step test scores of one evaluation (one detector, one seed), as evaluate() saved them."""
-
-    detector: str
-    seed: int
-    scores: list[np.ndarray]
-    success: np.ndarray
-    condition: np.ndarray
-    threshold: float
-    path: Path
-
-    @property
-    def labels(self) -> np.ndarray:  # 1 = failure, the positive class
-        return (~self.success.astype(bool)).astype(int)
-
-    @property
-    def trajectory(self) -> np.ndarray:
-        from fgbench.metrics import trajectory_scores
-
-        return trajectory_scores(self.scores)
-
-
-# ----------------------------------------------------------------------------------------------
-# Finding what the protocols stored
-
-
-def _run_hint(task: str, modality: str, detector: str | None, profile: str, force: bool = False) -> str:
-    cmd = f"fgbench run --task {task} --modality {modality}"
-    if detector:
-        cmd += f" --detector {detector}"
-    if profile != "default":
-        cmd += f" --profile {profile}"
-    return f"`{cmd}{' --force' if force else ''}`"
-
-
-def load_scores(row: pd.Series) -> tuple[ScoreSet | None, str]:
-    """The score file of one detection.csv row (its task, modality, detector, seed, rollout_files),
-    or None and why not."""
-    from fgbench.protocols.detection import scores_path
-
-    files = json.loads(row["rollout_files"])
-    path = scores_path(row["task"], row["modality"], row["detector"], int(row["seed"]), files)
-    if not path.exists():
-        return None, f"no score file {path}"
-    with np.load(path) as z:
-        n = len(z["success"])
-        return ScoreSet(str(row["detector"]), int(row["seed"]), [z[f"scores_{i}"] for i in range(n)],
-                        z["success"].astype(bool), z["condition"].astype(str), float(z["threshold"]), path), ""
-
-
-def find_rollout_file(task: str, modality: str, file_hash: str) -> Path | None:
-    """The cached rollout file with this content hash (as recorded in a results row), if any."""
-    folder = cache.cache_root() / "rollouts"
-    if not folder.is_dir():
-        return None
-    for path in sorted(folder.glob(f"{task}-{modality}-*.hdf5")):
-        if cache.file_hash(path) == file_hash:
-            return path
-    return None
-
-
-def detector_pickle(task: str, modality: str, detector: str, seed: int, files: dict, config: dict,
-                    alpha: float) -> Path:
-    """Where `detection.calibrated_detector` caches the fitted detector of these rollouts."""
-    from fgbench.protocols.detection import detector_path
-
-    return detector_path(task, modality, detector, seed, files, config, alpha)
-
-
-# ----------------------------------------------------------------------------------------------
-# Plots
-
-
-def _colours(detectors: list[str]) -> dict[str, tuple]:
-    from matplotlib import colormaps
-
-    cmap = colormaps["tab10"] if len(detectors) <= 10 else colormaps["tab20"]
-    return {d: cmap(i % cmap.N) for i, d in enumerate(detectors)}
-
-
-def _is_sanity(detector: str) -> bool:
-    from fgbench.leaderboard import _is_sanity as sanity
-
-    return sanity(detector)
-
-
-def plot_roc_pr(sets: list[ScoreSet], path: Path, title: str) -> None:
-    from sklearn.metrics import auc, average_precision_score, precision_recall_curve, roc_curve
-
-    colours = _colours([s.detector for s in sets])
-    fig = _figure(11, 4.8)
-    roc_ax, pr_ax = fig.subplots(1, 2)
-    for s in sets:
-        y, score = s.labels, s.trajectory
-        style = dict(color=colours[s.detector], lw=1.6, ls="--" if _is_sanity(s.detector) else "-")
-        fpr, tpr, _ = roc_curve(y, score)
-        roc_ax.plot(fpr, tpr, label=f"{s.detector} ({auc(fpr, tpr):.3f})", **style)
-        precision, recall, _ = precision_recall_curve(y, score)
-        pr_ax.step(recall, precision, where="post", label=f"{s.detector} ({average_precision_score(y, score):.3f})",
-                   **style)
-    roc_ax.plot([0, 1], [0, 1], color="grey", lw=1, ls=":", label="chance (0.5)")
-    prevalence = float(sets[0].labels.mean())
-    pr_ax.axhline(prevalence, color="grey", lw=1, ls=":", label=f"prevalence ({prevalence:.3f})")
-    roc_ax.set(xlabel="false-positive rate (successes alarmed)", ylabel="true-positive rate (failures caught)",
-               title="ROC (legend: AUROC)", xlim=(0, 1), ylim=(0, 1.01))
-    pr_ax.set(xlabel="recall", ylabel="precision", title="precision-recall (legend: AUPRC)", xlim=(0, 1),
-              ylim=(0, 1.01))
-    for ax in (roc_ax, pr_ax):
-        ax.legend(fontsize=7, loc="lower right" if ax is roc_ax else "upper right")
-        ax.grid(alpha=0.3)
-    fig.suptitle(title)
-    _save(fig, path)
-
-
-def _stack(scores: list[np.ndarray]) -> np.ndarray:
-    longest = max(len(s) for s in scores)
-    out = np.full((len(scores), longest), np.nan)
-    for i, s in enumerate(scores):
-        out[i, : len(s)] = s
-    return out
-
-
-def plot_score_curves(sets: list[ScoreSet], path: Path, title: str) -> None:
-    n = len(sets)
-    cols = min(n, 3)
-    rows = math.ceil(n / cols)
-    fig = _figure(4.2 * cols, 3.0 * rows)
-    axes = np.atleast_1d(fig.subplots(rows, cols)).ravel()
-    for ax, s in zip(axes, sets):
-        for label, mask, colour in (("successes", s.success, "tab:blue"), ("failures", ~s.success, "tab:red")):
-            chosen = [sc for sc, m in zip(s.scores, mask) if m]
-            if not chosen:
-                continue
-            m = _stack(chosen)
-            with np.errstate(all="ignore"):
-                mean, std = np.nanmean(m, 0), np.nanstd(m, 0)
-            t = np.arange(len(mean))
-            ax.plot(t, mean, color=colour, lw=1.4, label=f"{label} (n={len(chosen)})")
-            ax.fill_between(t, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
-        if np.isfinite(s.threshold):
-            ax.axhline(s.threshold, color="black", lw=1, ls="--", label="τ")
-        ax.set_title(f"{s.detector} (seed {s.seed})" + (" — sanity" if _is_sanity(s.detector) else ""), fontsize=9)
-        ax.set_xlabel("step", fontsize=8)
-        ax.set_ylabel("score", fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    for ax in axes[n:]:
-        ax.set_visible(False)
-    fig.suptitle(title)
-    _save(fig, path)
-
-
-# ----------------------------------------------------------------------------------------------
-# Figures of one task x modality cell
-
-
-def _slug(*parts: str) -> str:
-    return "_".join(str(p).replace("/", "-").replace(" ", "-") for p in parts)
 
 
 def _pooled_counts(df: pd.DataFrame, detector: str, seed: int) -> tuple[int, int] | None:
@@ -251,6 +90,7 @@ def _cell_score_sets(df: pd.DataFrame, task: str, modality: str, profile: str) -
                     why.append(f"seed {s.seed}: {s.path} gives AUROC {ours:.4f}, detection.csv {csv_auroc:.4f} "
                                "(a stale score file)")
                     continue
+            s.sanity = is_sanity(detector, df)
             sets.append(s)
             break
         else:
@@ -311,8 +151,8 @@ def _detector_figures(df: pd.DataFrame, task: str, modality: str, profile: str, 
     seed's cached fit; where the fit or the training rollouts are not cached, one entry saying so
     and which command makes them."""
     from fgbench.detector import Detector, get_detector
-    from fgbench.protocols.detection import load_detector_payload
-    from fgbench.rollout import load_rollouts
+    from fgbench.protocols.common import load_detector_payload
+    from fgbench.data import load_rollouts
 
     cell, slug = f"{task} / {modality}", _slug(task, modality)
     entries = []
@@ -371,92 +211,14 @@ def _detector_figures(df: pd.DataFrame, task: str, modality: str, profile: str, 
 
 
 def _protocol_figures(results: Path, profile: str, out: Path) -> list[FigureEntry]:
+    """The figures the protocols' runs drew (restart episodes, timing bands), as each protocol lists them."""
+    from fgbench.protocols.base import protocols_in_order
+
     folder = results / profile / "figures"
-    entries = []
-    for png in sorted(folder.glob("*.png")) if folder.is_dir() else []:
-        kind = png.stem.split("_")[0]
-        command = {"restart": "fgbench restart", "timing": "fgbench timing"}.get(kind, "a protocol run")
-        entries.append(FigureEntry(png.stem, file=os.path.relpath(png, out),
-                                   caption=f"`{png.name}`, drawn by `{command}` (see the {kind} tables below)."))
-    return entries
-
-
-# ----------------------------------------------------------------------------------------------
-# The page
-
-
-def _markdown_html(text: str) -> str:
-    """The leaderboard's Markdown as HTML (raw HTML in it is escaped), headings one level down."""
-    from markdown_it import MarkdownIt
-
-    md = MarkdownIt("commonmark", {"html": False}).enable("table")
-    tokens = md.parse(text)
-    for t in tokens:
-        if t.type in ("heading_open", "heading_close"):
-            t.tag = f"h{min(6, int(t.tag[1]) + 1)}"
-    return md.renderer.render(tokens, md.options, {})
-
-
-def _inline(text: str) -> str:
-    """Escape, then `code` spans."""
-    parts = html.escape(text).split("`")
-    return "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
-
-
-STYLE = """
-body { font-family: system-ui, sans-serif; max-width: 1250px; margin: 1.5em auto; padding: 0 1em; color: #222; }
-figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
-figcaption { font-size: 0.9em; color: #444; max-width: 1100px; }
-.missing { background: #fff4e5; border-left: 4px solid #f0a030; padding: 0.5em 0.8em; }
-.notes { font-size: 0.85em; color: #555; }
-table { border-collapse: collapse; font-size: 0.85em; margin: 0.6em 0; }
-th, td { border: 1px solid #ccc; padding: 2px 6px; text-align: left; } th { background: #f3f3f3; }
-code { background: #f4f4f4; padding: 0 2px; }
-"""
-
-IMAGES_SCRIPT = """
-window.addEventListener("load", function () {
-  var images = Array.prototype.slice.call(document.images);
-  document.body.dataset.imagesTotal = images.length;
-  document.body.dataset.imagesLoaded = images.filter(function (i) { return i.complete && i.naturalWidth > 0; }).length;
-});
-"""
-
-
-def _figure_html(f: FigureEntry) -> list[str]:
-    out = [f"<h4>{_inline(f.title)}</h4>"]
-    if f.file:
-        out += [f'<figure><img src="{html.escape(Path(f.file).as_posix())}" alt="{html.escape(f.title)}">',
-                f"<figcaption>{_inline(f.caption)}</figcaption></figure>"]
-    else:
-        out.append(f'<p class="missing">Not drawn: {_inline(f.missing)}</p>')
-    if f.notes:
-        out.append('<ul class="notes">' + "".join(f"<li>{_inline(n)}</li>" for n in f.notes) + "</ul>")
-    return out
-
-
-def _page(profile: str, results: Path, figures: dict[str, list[FigureEntry]], tables: str) -> str:
-    n_img = sum(1 for fs in figures.values() for f in fs if f.file)
-    missing = [f for fs in figures.values() for f in fs if not f.file]
-    body = [f"<h1>fgbench report — profile <code>{html.escape(profile)}</code></h1>",
-            f"<p>Generated by <code>fgbench report --profile {html.escape(profile)}</code> from "
-            f"<code>{html.escape(str(results / profile))}</code> and the artifact cache "
-            f"<code>{html.escape(str(cache.cache_root()))}</code>. Figures are drawn from the score files, rollouts "
-            "and fitted detectors the protocols cached for exactly the rollout files named in each results row; "
-            "nothing is recollected or refitted. Tables: the leaderboard, from the results tables alone.</p>",
-            f"<p>{n_img} figures drawn, {len(missing)} not drawn (each says why).</p>",
-            "<nav><ul>" + "".join(f'<li><a href="#{_slug("s", s)}">{html.escape(s)}</a></li>' for s in figures)
-            + '<li><a href="#tables">Tables</a></li></ul></nav>']
-    for section, fs in figures.items():
-        body.append(f'<section id="{_slug("s", section)}"><h2>{html.escape(section)}</h2>')
-        for f in fs:
-            body += _figure_html(f)
-        body.append("</section>")
-    body.append(f'<section id="tables">{tables}</section>')  # the leaderboard's own title heads it
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>fgbench report — {html.escape(profile)}</title><style>{STYLE}</style></head>\n"
-            f'<body data-images-total="{n_img}" data-images-loaded="0">\n' + "\n".join(body)
-            + f"\n<script>{IMAGES_SCRIPT}</script>\n</body></html>\n")
+    if not folder.is_dir():
+        return []
+    return [FigureEntry(png.stem, file=os.path.relpath(png, out), caption=caption)
+            for protocol in protocols_in_order() for png, caption in protocol.figures(folder)]
 
 
 def default_output(profile: str) -> Path:

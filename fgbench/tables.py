@@ -1,0 +1,98 @@
+"""Markdown tables from results tables: the helpers every leaderboard section uses.
+
+Nothing here computes a score: values are read from rows a protocol wrote and aggregated as mean ±
+std over detector seeds. Reads pandas only: neither the simulator nor the detectors are imported.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+
+
+def fmt(mean: float, std: float | None = None, digits: int = 3) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "–"
+    text = f"{mean:.{digits}f}"
+    if std is not None and not math.isnan(std):
+        text += f" ± {std:.{digits}f}"
+    return text
+
+
+def table(header: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return out
+
+
+def is_sanity(detector: str, df: pd.DataFrame | None = None) -> bool:
+    """Whether `detector` is a sanity reference (episode_length, random): from the rows' own
+    `detector_kind` column, which the detection protocol writes; tables written before that
+    column existed ask the detector registry (which imports the detector's module)."""
+    if df is not None and "detector_kind" in df:
+        kinds = df.loc[df.detector == detector, "detector_kind"].dropna()
+        if len(kinds):
+            return kinds.iloc[0] == "sanity"
+    from fgbench.detector import DETECTORS
+
+    try:
+        return DETECTORS.get(detector).traits().is_sanity
+    except Exception:  # a detector whose package is not installed here: results alone decide
+        return False
+
+
+class Cell:
+    """The rows of one task × modality of a results table, aggregated over seeds; `by` names the
+    column whose values are the table's rows (detector, or ablation)."""
+
+    def __init__(self, df: pd.DataFrame, by: str = "detector"):
+        self.df, self.by = df, by
+
+    def stat(self, key: str, pool: str, metric: str) -> tuple[float, float, int]:
+        v = self.df[(self.df[self.by] == key) & (self.df.pool == pool) & (self.df.metric == metric)]["value"]
+        v = v.dropna()
+        if v.empty:
+            return math.nan, math.nan, 0
+        return float(v.mean()), (float(v.std()) if len(v) > 1 else math.nan), int(len(v))
+
+    def counts(self, pool: str) -> tuple[int, int, bool] | None:
+        rows = self.df[(self.df.pool == pool) & self.df.n_fail.notna()] if "n_fail" in self.df else self.df.iloc[:0]
+        if rows.empty:
+            return None
+        r = rows.iloc[0]
+        return int(r.n_fail), int(r.n_success), bool(r.insufficient in (True, "True", 1))
+
+    def insufficient(self, pool: str) -> bool:
+        c = self.counts(pool)
+        return c is None or c[2]
+
+    def not_run(self) -> dict[str, str]:
+        """Why each detector that has no score here has none: not runnable here, or an error."""
+        rows = self.df[self.df.metric.isin(["not_run", "error"])]
+        return {k: ("error: " if (g.metric == "error").any() else "") + str(g.reason.iloc[0])
+                for k, g in rows.groupby(self.by)}
+
+    def keys(self) -> list[str]:
+        return list(dict.fromkeys(self.df[~self.df.metric.isin(["not_run", "error", "condition_skipped"])][self.by]))
+
+    def is_sanity(self, key: str) -> bool:
+        return self.by == "detector" and is_sanity(key, self.df)
+
+    def best(self, keys: list[str], pool: str, metric: str) -> str | None:
+        """The key with the highest mean of `metric` in `pool`, sanity detectors excluded."""
+        scored = [(self.stat(k, pool, metric)[0], k) for k in keys if not self.is_sanity(k)]
+        scored = [(m, k) for m, k in scored if not math.isnan(m)]
+        return max(scored)[1] if scored else None
+
+
+def metric_table(df: pd.DataFrame, index: list[str], metrics: dict[str, str]) -> list[str]:
+    """One row per index combination, one column per metric (label: metric name), mean over seeds."""
+    if df.empty:
+        return ["(no rows)", ""]
+    pivot = df[df.metric.isin(list(metrics))].pivot_table(index=index, columns="metric", values="value", aggfunc="mean")
+    rows = []
+    for key, row in pivot.iterrows():
+        key = key if isinstance(key, tuple) else (key,)
+        rows.append([*key, *(fmt(row.get(m, math.nan), digits=3) for m in metrics)])
+    return table(index + list(metrics.values()), rows) + [""]
