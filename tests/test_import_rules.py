@@ -50,6 +50,14 @@ def _violations(importers: list[str], forbidden: tuple[str, ...], forbidden_pack
             if any(_under(i, f) for f in forbidden) and i not in forbidden_packages]
 
 
+def test_every_package_folder_is_in_pyproject_s_package_list():
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {m for m, path in MODULES.items() if path.name == "__init__.py"}
+    assert folders - listed == set()
+
+
 def test_the_module_list_is_complete():
     assert {"fgbench.cli", "fgbench.protocols.detection", "fgbench.baselines.distance"} <= set(MODULES)
 

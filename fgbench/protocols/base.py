@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import abc
 import importlib
+import pkgutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -22,9 +23,6 @@ if TYPE_CHECKING:
     import pandas as pd
 
     from fgbench.profile import Profile
-
-BUILTIN = ("detection", "ablation", "restart", "timing")
-
 
 @dataclass(frozen=True)
 class Job:
@@ -89,8 +87,12 @@ class Protocol(abc.ABC):
 
 
 def _load_builtin_protocols() -> None:
-    for name in BUILTIN:
-        importlib.import_module(f"fgbench.protocols.{name}")
+    """Every module of this package but the shared ones: a new protocol is one new module."""
+    import fgbench.protocols as pkg
+
+    for info in pkgutil.iter_modules(pkg.__path__):
+        if info.name not in ("base", "common"):
+            importlib.import_module(f"{pkg.__name__}.{info.name}")
 
 
 PROTOCOLS: Registry[Protocol] = Registry("protocol", entry_point_group="fgbench.protocols",
