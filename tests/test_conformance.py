@@ -17,6 +17,8 @@ from fgbench.testing import CHECKS, ConformanceError, check_detector, synthetic_
 KIT_CONFIG = {
     "failguard": dict(hidden_dim=16, layers=1, heads=2, ffn_dim=32, window=6, steps=20, eval_every=10, batch_size=8,
                       lr=1e-3, negatives_per_positive=2),
+    "failguard_plus": dict(hidden_dim=16, layers=1, heads=2, ffn_dim=32, window=6, steps=20, eval_every=10,
+                           batch_size=8, lr=1e-3, negatives_per_positive=2, dims_fraction=0.3, distance_weight=0.5),
     "deep_svdd": dict(hidden=(16, 8), rep_dim=4, epochs=4, pretrain_epochs=2, lr=1e-3, batch_size=64),
     "lstm_ed": dict(window=4, hidden=8, steps=20, eval_every=10, batch_size=16),
     "simplenet": dict(noise_std="auto", epochs=3, passes_per_epoch=1, batch_size=64),

@@ -30,8 +30,9 @@ augmentations: never a test rollout. Every ablation of the paper's Table 4 is a 
 (ABLATIONS, in ablations.py); the oracle "mixed data" needs real failures and declares so.
 
 The package: net.py (FailGuardNet and the losses), detector.py (FailGuardConfig, the training-window
-sampler and its noise, the FailGuard detector), ablations.py (ABLATIONS) and figures.py (the paper's
-Figures 5 and 7, drawn by `FailGuard.figures` for `fgbench report`; imported only when drawn).
+sampler and its noise, the FailGuard detector), ablations.py (ABLATIONS), figures.py (the paper's
+Figures 5 and 7, drawn by `FailGuard.figures` for `fgbench report`; imported only when drawn) and
+plus.py (`failguard_plus`, fgbench's own improvement on the method, registered apart).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from fgbench.baselines.failguard.ablations import ABLATIONS
 from fgbench.baselines.failguard.detector import (CONTRASTIVE_KINDS, NOISE_KINDS, TRAIN_ON, FailGuard,
                                                   FailGuardConfig)
 from fgbench.baselines.failguard.net import FailGuardNet, infonce_loss, supcon_loss
+from fgbench.baselines.failguard.plus import ABLATIONS_PLUS, FailGuardPlus, FailGuardPlusConfig
 
-__all__ = ["ABLATIONS", "CONTRASTIVE_KINDS", "NOISE_KINDS", "TRAIN_ON", "FailGuard", "FailGuardConfig", "FailGuardNet",
-           "infonce_loss", "supcon_loss"]
+__all__ = ["ABLATIONS", "ABLATIONS_PLUS", "CONTRASTIVE_KINDS", "NOISE_KINDS", "TRAIN_ON", "FailGuard", "FailGuardConfig", "FailGuardNet",
+           "FailGuardPlus", "FailGuardPlusConfig", "infonce_loss", "supcon_loss"]

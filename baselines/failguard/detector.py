@@ -147,10 +147,11 @@ class _Trajectories:
 class FailGuard(Detector):
     consumes = "features"
     ablations = ABLATIONS
+    _config_class = FailGuardConfig
 
     def __init__(self, seed: int = 0, **config):
         super().__init__(seed=seed, **config)
-        self.cfg = replace(FailGuardConfig(), **config)
+        self.cfg = replace(self._config_class(), **config)
         self.cfg.validate()
         self.inputs = InputStandardiser(self.name, "features")  # float32 out, like the net
         self.net: FailGuardNet | None = None
@@ -190,9 +191,10 @@ class FailGuard(Detector):
         n_valid = max(1, int(round(cfg.valid_fraction * len(positives))))
         valid_idx, train_idx = order[:n_valid], order[n_valid:]
         std = lambda rs: [self.inputs.rollout(r) for r in rs]  # noqa: E731
-        pos_train = _Trajectories(std([positives[i] for i in train_idx]), [0] * len(train_idx), cfg, self.k_hidden)
-        pos_valid = _Trajectories(std([positives[i] for i in valid_idx]), [0] * len(valid_idx), cfg, self.k_hidden)
-        real_fail = _Trajectories(std(failures), [1] * len(failures), cfg, self.k_hidden) if cfg.train_on == "mixed" else None
+        windows = self._trajectories
+        pos_train = windows(std([positives[i] for i in train_idx]), [0] * len(train_idx), cfg, self.k_hidden)
+        pos_valid = windows(std([positives[i] for i in valid_idx]), [0] * len(valid_idx), cfg, self.k_hidden)
+        real_fail = windows(std(failures), [1] * len(failures), cfg, self.k_hidden) if cfg.train_on == "mixed" else None
 
         net = FailGuardNet(train[0].features.shape[1], cfg)
         opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -213,15 +215,18 @@ class FailGuard(Detector):
                 net.eval()
                 with torch.no_grad():
                     vloss, vacc = self._loss(net, *vbatch)
-                self.history.append({"step": step, "train_loss": loss.item(), "valid_loss": vloss.item(),
-                                     "valid_accuracy": vacc, "seconds": time.perf_counter() - start})
-                if vloss.item() < best - 1e-4:
-                    best, best_state, bad = vloss.item(), copy.deepcopy(net.state_dict()), 0
+                    record = {"step": step, "train_loss": loss.item(), "valid_loss": vloss.item(),
+                              "valid_accuracy": vacc}
+                    criterion = self._selection_criterion(net, pos_valid, record)
+                self.history.append({**record, "seconds": time.perf_counter() - start})
+                if criterion < best - 1e-4:  # NaN never improves
+                    best, best_state, bad = criterion, copy.deepcopy(net.state_dict()), 0
                 else:
                     bad += 1
                     if bad >= cfg.patience:
                         break
-        net.load_state_dict(best_state)
+        if best_state is not None:  # else every evaluation was NaN: keep the last weights (history says so)
+            net.load_state_dict(best_state)
         net.eval()
         self.net = net
         self._online = None  # traced again from the new weights at the next reset()
@@ -230,6 +235,12 @@ class FailGuard(Detector):
                 x, last, *_ = pos_train.sample(1024, np.random.default_rng(self.seed + 2))
                 self.prototype = F.normalize(F.normalize(net(x, last)[0], dim=-1).mean(0), dim=0)
         self.train_seconds = time.perf_counter() - start
+
+    _trajectories = _Trajectories  # the training-window sampler and its negatives
+
+    def _selection_criterion(self, net, valid: _Trajectories, record: dict) -> float:
+        """What early stopping minimises: the held-out windows' loss."""
+        return record["valid_loss"]
 
     def _batch(self, pos: _Trajectories, real_fail: _Trajectories | None, n: int, rng, gen):
         c = self.cfg.negatives_per_positive
@@ -310,23 +321,26 @@ class FailGuard(Detector):
 
     @torch.no_grad()
     def _windows(self, rollout: Rollout) -> tuple[list[torch.Tensor], np.ndarray]:
-        """All windows at once: the first W steps share one causal pass; later steps need their own
-        window (positions restart at 0 for every window, as in streaming). -> embeddings in step
-        order (in parts), scores."""
         if self.net is None:
-            raise FgbenchError("failguard is not fitted: call fit() before scoring")
-        f = torch.as_tensor(self.inputs.rollout(rollout))
+            raise FgbenchError(f"{self.name} is not fitted: call fit() before scoring")
+        return self._windows_of(self.net, torch.as_tensor(self.inputs.rollout(rollout)))
+
+    @torch.no_grad()
+    def _windows_of(self, net: FailGuardNet, f: torch.Tensor) -> tuple[list[torch.Tensor], np.ndarray]:
+        """The windows ending at every step of standardised features f (T, D), all at once: the
+        first W steps share one causal pass; later steps need their own window (positions restart
+        at 0 for every window, as in streaming). -> embeddings in step order (in parts), scores."""
         T, W = len(f), self.cfg.window
         scores = np.empty(T)
         head = f[: min(W, T)][None]
-        e = self.net.embed_all(head)[0]
+        e = net.embed_all(head)[0]
         parts = [e]
-        scores[: min(W, T)] = self._score_embeddings(e, self.net.head(e).squeeze(-1)).numpy()
+        scores[: min(W, T)] = self._score_embeddings(e, net.head(e).squeeze(-1)).numpy()
         if T > W:
             windows = f.unfold(0, W, 1).permute(0, 2, 1)[1:]  # windows ending at W .. T-1
             for i in range(0, len(windows), 256):
                 chunk = windows[i : i + 256]
-                e, logit = self.net(chunk, torch.full((len(chunk),), W - 1))
+                e, logit = net(chunk, torch.full((len(chunk),), W - 1))
                 parts.append(e)
                 scores[W + i : W + i + len(chunk)] = self._score_embeddings(e, logit).numpy()
         return parts, scores

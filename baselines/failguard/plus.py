@@ -1,0 +1,183 @@
+"""FailGuard+: fgbench's own detector on FailGuard's idea, with the weaknesses measured in FailGuard
+removed. Success-only training with simulated negatives and the same causal transformer over
+standardised [h, a]; what differs, each a switch with its own ablation (`ABLATIONS_PLUS`):
+
+  between_spread  negatives' σ² = σ_traj² + between_spread² (the spread over all training
+                  successes is 1 in standardised units): FailGuard's per-trajectory σ is ~0 on
+                  dimensions constant within an episode (object pose, goal), so it never perturbs
+                  the context that an out-of-distribution episode changes.
+  offset_fraction that share of negatives gets one noise draw held over the whole window (a smooth
+                  shift) instead of i.i.d. noise per step: i.i.d. noise alone teaches the net to
+                  look for jitter and miss a constant offset.
+  scale_min/max   each negative's noise is scaled by a factor drawn log-uniformly from
+                  [scale_min, scale_max], so negatives cover near and far from the data, not only
+                  the thin shell at one σ.
+  pad_start       a window at the start of an episode is padded with copies of its first step, so
+                  every window the net sees, in training and scoring, is `window` steps long
+                  (short windows scored high and decided many rollouts' maxima).
+  select_on       "trajectories": early stopping keeps the checkpoint whose held-out training
+                  successes' max scores best separate from the same successes with a shift or
+                  jitter injected from a random step (trajectory-level, as the benchmark scores),
+                  "loss": FailGuard's held-out window loss.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fgbench.baselines.failguard.detector import FailGuard, FailGuardConfig, _Trajectories
+from fgbench.detector import register_detector
+from fgbench.errors import FgbenchError
+
+SELECT_ON = ("trajectories", "loss")
+
+ABLATIONS_PLUS: dict[str, dict] = {
+    "no_between_spread": {"between_spread": 0.0},
+    "no_offsets": {"offset_fraction": 0.0},
+    "single_scale": {"scale_max": 1.0},
+    "no_start_padding": {"pad_start": False},
+    "select_on_loss": {"select_on": "loss"},
+}
+
+
+@dataclass(frozen=True)
+class FailGuardPlusConfig(FailGuardConfig):
+    between_spread: float = 1.0
+    offset_fraction: float = 0.5
+    scale_min: float = 1.0
+    scale_max: float = 4.0
+    dims_fraction: float = 1.0  # each negative perturbs this share of the dimensions (at least one)
+    pad_start: bool = True
+    distance_weight: float = 0.0  # adds w x (squared Mahalanobis distance of the step / its training median)
+    select_on: str = "trajectories"
+    validation_copies: int = 2  # perturbed copies of each held-out success per kind (shift, jitter)
+
+    def validate(self) -> None:
+        super().validate()
+        if self.noise != "trajectory":
+            raise FgbenchError("failguard_plus builds its own noise from the trajectory σ; leave `noise` unset")
+        if not 0.0 <= self.offset_fraction <= 1.0 or not 0.0 < self.scale_min <= self.scale_max or \
+                self.between_spread < 0.0:
+            raise FgbenchError("failguard_plus needs 0 <= offset_fraction <= 1, 0 < scale_min <= scale_max, "
+                               "between_spread >= 0")
+        if self.select_on not in SELECT_ON:
+            raise FgbenchError(f"failguard_plus select_on {self.select_on!r} unknown; choose from {SELECT_ON}")
+        if self.select_on == "trajectories" and not self.use_bce:
+            raise FgbenchError("failguard_plus select_on = 'trajectories' scores with the BCE head; keep use_bce")
+
+
+class _PlusTrajectories(_Trajectories):
+    def sample(self, n, rng):
+        if not self.cfg.pad_start:
+            return super().sample(n, rng)
+        W = self.cfg.window
+        traj = rng.choice(len(self.feats), size=n, p=self.lengths / self.lengths.sum())
+        end = np.array([rng.integers(0, self.lengths[j]) for j in traj])
+        x = torch.stack([self.feats[j][np.clip(np.arange(t - W + 1, t + 1), 0, None)] for j, t in zip(traj, end)])
+        return x, torch.full((n,), W - 1, dtype=torch.long), torch.as_tensor(traj), torch.as_tensor(end)
+
+    def augment(self, x, last, traj, end, c, gen):
+        cfg = self.cfg
+        n, W, D = x.shape
+        sigma = torch.stack([self.sigma[j] for j in traj.tolist()])[:, None, None, :]  # (n,1,1,D)
+        sigma = torch.sqrt(sigma**2 + cfg.between_spread**2)
+        lo, hi = math.log(cfg.scale_min), math.log(cfg.scale_max)
+        scale = torch.exp(lo + torch.rand((n, c, 1, 1), generator=gen) * (hi - lo))
+        jitter = torch.randn((n, c, W, D), generator=gen)
+        offset = torch.randn((n, c, 1, D), generator=gen).expand(n, c, W, D)
+        held = torch.rand((n, c, 1, 1), generator=gen) < cfg.offset_fraction
+        eps = torch.where(held, offset, jitter)
+        if cfg.dims_fraction < 1.0:
+            chosen = torch.rand((n, c, 1, D), generator=gen) < cfg.dims_fraction
+            chosen[..., 0, torch.randint(D, (1,), generator=gen)] = True  # never an unperturbed negative
+            eps = eps * chosen
+        noisy = x[:, None] + cfg.noise_scale * scale * sigma * eps * self.noise_mask
+        valid = (torch.arange(W)[None, :] <= last[:, None]).float()[:, None, :, None]
+        return noisy * valid
+
+
+@register_detector("failguard_plus")
+class FailGuardPlus(FailGuard):
+    ablations = ABLATIONS_PLUS
+    _config_class = FailGuardPlusConfig
+    _trajectories = _PlusTrajectories
+
+    # -- the distance term ----------------------------------------------------------------------
+    def fit(self, train) -> None:
+        self._distance = None
+        if self.cfg.distance_weight > 0:
+            from sklearn.covariance import LedoitWolf
+
+            self.inputs.fit([r for r in train if r.success])
+            x = np.concatenate([self.inputs.rollout(r) for r in train if r.success]).astype(np.float64)
+            precision = LedoitWolf().fit(x).precision_
+            d = np.einsum("td,de,te->t", x, precision, x)
+            self._distance = (precision, float(np.median(d)))
+        super().fit(train)
+
+    def _distance_term(self, f: np.ndarray) -> np.ndarray:
+        """(T,) w x squared Mahalanobis distance of each standardised step over its training median."""
+        if getattr(self, "_distance", None) is None:
+            return np.zeros(len(f))
+        precision, median = self._distance
+        f = np.asarray(f, dtype=np.float64)
+        return self.cfg.distance_weight * np.einsum("td,de,te->t", f, precision, f) / median
+
+    # -- model selection ------------------------------------------------------------------------
+    def _selection_criterion(self, net, valid: _Trajectories, record: dict) -> float:
+        if self.cfg.select_on == "loss":
+            return record["valid_loss"]
+        from sklearn.metrics import roc_auc_score
+
+        successes, perturbed = [], []
+        rng = torch.Generator().manual_seed(self.seed + 3)
+        for f in valid.feats:
+            sigma = torch.sqrt(f.std(0, unbiased=False) ** 2 + self.cfg.between_spread**2) * valid.noise_mask
+            successes.append(self._windows_of(net, f)[1].max())
+            for _ in range(self.cfg.validation_copies):
+                onset = int(torch.randint(len(f), (1,), generator=rng))
+                for held in (True, False):  # a shift held from the onset on, and jitter
+                    noise = torch.randn((1 if held else len(f) - onset, f.shape[1]), generator=rng) * sigma
+                    g = f.clone()
+                    g[onset:] += noise
+                    perturbed.append(self._windows_of(net, g)[1].max())
+        y = np.r_[np.zeros(len(successes)), np.ones(len(perturbed))]
+        auroc = roc_auc_score(y, np.r_[successes, perturbed])
+        record["valid_trajectory_auroc"] = float(auroc)
+        return -auroc
+
+    # -- scoring --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def _windows_of(self, net, f: torch.Tensor) -> tuple[list[torch.Tensor], np.ndarray]:
+        if not self.cfg.pad_start:
+            parts, scores = super()._windows_of(net, f)
+            return parts, scores + self._distance_term(f.numpy())
+        W = self.cfg.window
+        padded = torch.cat([f[:1].expand(W - 1, -1), f])
+        windows = padded.unfold(0, W, 1).permute(0, 2, 1)  # (T, W, D): the window ending at each step
+        parts, scores = [], []
+        for i in range(0, len(windows), 256):
+            chunk = windows[i : i + 256]
+            e, logit = net(chunk, torch.full((len(chunk),), W - 1))
+            parts.append(e)
+            scores.append(self._score_embeddings(e, logit).numpy())
+        return parts, np.concatenate(scores) + self._distance_term(f.numpy())
+
+    @torch.no_grad()
+    def step(self, frame) -> float:
+        if not self.cfg.pad_start:
+            return super().step(frame) + float(self._distance_term(self.inputs.frame(frame)[None])[0])
+        x = self.inputs.frame(frame)
+        if not self._window:  # the first step stands in for the steps before the episode
+            self._window.extend([x] * (self.cfg.window - 1))
+        self._window.append(x)
+        e, logit = self._online(torch.from_numpy(np.stack(self._window))[None], torch.tensor([self.cfg.window - 1]))
+        return float(self._score_embeddings(e, logit)[0]) + float(self._distance_term(x[None])[0])
+
+    def figures(self, context) -> list:
+        """None of its own: FailGuard's Figures 5 and 7 show FailGuard's noise, not this detector's."""
+        return []

@@ -1,0 +1,100 @@
+"""failguard_plus: its negatives, start padding, distance term and model selection; FailGuard's
+early stopping survives NaN evaluations."""
+
+import numpy as np
+import pytest
+import torch
+
+from fgbench.baselines.failguard import FailGuard, FailGuardPlus, FailGuardPlusConfig
+from fgbench.baselines.failguard.plus import _PlusTrajectories
+from fgbench.errors import FgbenchError
+from fgbench.testing import synthetic_rollouts
+
+TINY = dict(hidden_dim=16, layers=1, heads=2, ffn_dim=32, window=6, steps=20, eval_every=10, batch_size=8, lr=1e-3,
+            negatives_per_positive=2)
+
+
+def _trajectories(cfg, T=30, D=5, constant_dim=True, seed=0):
+    f = torch.randn(T, D, generator=torch.Generator().manual_seed(seed))
+    if constant_dim:
+        f[:, 0] = 0.25  # episode-level context: constant within the trajectory
+    return _PlusTrajectories([f.numpy()], [0], cfg, k_hidden=D - 1)
+
+
+def _negatives(cfg, n=64, c=4, seed=0):
+    traj = _trajectories(cfg)
+    x, last, j, end = traj.sample(n, np.random.default_rng(seed))
+    return x, traj.augment(x, last, j, end, c, torch.Generator().manual_seed(seed)) - x[:, None]
+
+
+def test_between_trajectory_spread_perturbs_dimensions_constant_within_the_episode():
+    _, eps = _negatives(FailGuardPlusConfig(offset_fraction=0.0, scale_max=1.0, between_spread=1.0))
+    assert 0.8 < float(eps[..., 0].std()) < 1.2  # σ_traj = 0 there: the spread over successes (1) remains
+    _, eps = _negatives(FailGuardPlusConfig(offset_fraction=0.0, scale_max=1.0, between_spread=0.0))
+    assert float(eps[..., 0].abs().max()) == 0.0  # FailGuard's noise: nothing on that dimension
+
+
+def test_offset_negatives_hold_one_draw_over_the_window_and_jitter_does_not():
+    _, held = _negatives(FailGuardPlusConfig(offset_fraction=1.0))
+    assert torch.allclose(held, held[:, :, :1].expand_as(held))
+    _, jitter = _negatives(FailGuardPlusConfig(offset_fraction=0.0))
+    assert float((jitter[:, :, 1:] - jitter[:, :, :1]).abs().mean()) > 0.1
+
+
+def test_noise_scales_spread_log_uniformly_up_to_scale_max():
+    cfg = FailGuardPlusConfig(offset_fraction=1.0, between_spread=1.0, scale_max=8.0, negatives_per_positive=4)
+    _, eps = _negatives(cfg, n=256)
+    norms = eps[:, :, 0, 0].abs().flatten()  # |N(0, 1)| x scale on the constant dimension
+    assert float(norms.max()) > 4.0 and float(torch.quantile(norms, 0.25)) < 1.0
+
+
+def test_sparse_negatives_perturb_the_chosen_share_of_dimensions_and_never_none():
+    cfg = FailGuardPlusConfig(dims_fraction=0.2, offset_fraction=1.0)
+    _, eps = _negatives(cfg, n=256)
+    touched = (eps[:, :, 0].abs() > 0).float()  # (n, c, D)
+    assert bool((touched.sum(-1) >= 1).all())
+    assert 0.15 < float(touched.mean()) < 0.4
+
+
+def test_start_padding_makes_every_window_full_length():
+    cfg = FailGuardPlusConfig(window=6, pad_start=True)
+    traj = _trajectories(cfg)
+    x, last, j, end = traj.sample(200, np.random.default_rng(1))
+    assert bool((last == 5).all())
+    early = int(np.flatnonzero(end.numpy() == 2)[0])
+    f = traj.feats[0]
+    assert torch.equal(x[early], torch.cat([f[:1].expand(3, -1), f[:3]]))
+
+
+def test_the_distance_term_makes_the_score_rise_with_distance():
+    train = [r for r in synthetic_rollouts(seed=0, n=10, steps=30) if r.success]
+    det = FailGuardPlus(seed=0, **TINY, distance_weight=1.0)
+    det.fit(train)
+    base = train[0]
+    scores = []
+    for k in (3.0, 100.0, 1000.0):
+        shifted = base.features.copy()
+        shifted[10:] += k * det.inputs.std.astype(np.float32)
+        scores.append(det.score(type(base)(features=shifted, success=True, action_dim=base.action_dim)).max())
+    assert scores[0] < scores[1] < scores[2]
+
+
+def test_model_selection_on_held_out_trajectories_is_recorded():
+    det = FailGuardPlus(seed=0, **TINY)
+    det.fit([r for r in synthetic_rollouts(seed=0, n=10, steps=30) if r.success])
+    assert all(0.0 <= h["valid_trajectory_auroc"] <= 1.0 for h in det.history)
+
+
+def test_invalid_plus_configs_are_rejected():
+    for bad in ({"offset_fraction": 1.5}, {"scale_min": 2.0, "scale_max": 1.0}, {"select_on": "luck"}, {"noise": "laplace"},
+                {"use_bce": False}):
+        with pytest.raises(FgbenchError):
+            FailGuardPlus(**bad)
+
+
+def test_failguard_keeps_its_last_weights_when_every_evaluation_is_nan(monkeypatch):
+    monkeypatch.setattr(FailGuard, "_selection_criterion", lambda self, net, valid, record: float("nan"))
+    det = FailGuard(seed=0, **TINY)
+    det.fit([r for r in synthetic_rollouts(seed=0, n=6, steps=20) if r.success])
+    assert det.net is not None and len(det.history) >= 1
+    assert np.all(np.isfinite(det.score(synthetic_rollouts(seed=1, n=1, steps=20)[0])))
