@@ -188,3 +188,75 @@ def _report(name: str, failed: dict[str, str]) -> list[str]:
         lines = "\n".join(f"  - {check}: {why}" for check, why in failed.items())
         raise ConformanceError(f"{name} fails {len(failed)} conformance check(s):\n{lines}")
     return list(CHECKS)
+
+
+# -- diagnostics: how a feature detector's score behaves, on synthetic trajectories ---------------
+DIAGNOSTICS = ("distance_scores", "monotone", "shift_auroc", "jitter_auroc", "context_auroc", "early_max_fraction")
+
+
+def _context_rollouts(n: int, steps: int, dim: int, context: int, seed: int) -> list[Rollout]:
+    """Successes whose first `context` feature dimensions are constant within an episode and vary
+    between episodes (an object's pose, a goal); the rest is a smooth random walk."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        f = np.cumsum(rng.normal(0, 0.1, (steps, dim)), 0)
+        f[:, :context] = rng.normal(0, 1.0, context)
+        out.append(Rollout(features=f.astype(np.float32), success=True, action_dim=2, seed=seed * 1000 + i))
+    return out
+
+
+def diagnose(detector: type[Detector] | str, *, seed: int = 0, episode_steps: int = 60, feature_dim: int = 8,
+             context_dims: int = 2, early_steps: int = 16, **config) -> dict:
+    """How a detector that reads features [h, a] scores departures from its training successes
+    (synthetic: `context_dims` episode-constant dimensions, the rest a random walk), in units of the
+    training features' spread σ (per dimension, over all steps):
+
+      distance_scores     the max score of a held-out success shifted by 1, 3, 10, 100 σ from
+                          mid-episode on
+      monotone            whether those four rise with the distance
+      shift_auroc         held-out successes vs the same shifted by a constant 1 σ from mid-episode
+      jitter_auroc        ... vs the same with i.i.d. noise of 1 σ per step from mid-episode
+      context_auroc       ... vs the same with only the episode-constant dimensions moved by 3 σ
+                          (a new context the policy has not seen), for the whole episode
+      early_max_fraction  the share of held-out successes whose max falls in their first
+                          `early_steps` steps (a start-of-episode artefact when large)
+
+    Returns a dict with those keys. Used by tests/test_diagnostics.py on every feature detector."""
+    from sklearn.metrics import roc_auc_score
+
+    cls = get_detector(detector) if isinstance(detector, str) else detector
+    steps, dim, context = episode_steps, feature_dim, context_dims
+    train = _context_rollouts(30, steps, dim, context, seed)
+    held = _context_rollouts(20, steps, dim, context, seed + 1)
+    det = cls(seed=seed, **config)
+    det.fit(train)
+    sigma = np.concatenate([r.features for r in train]).std(0)
+    rng = np.random.default_rng(seed + 2)
+    half = steps // 2
+
+    def changed(r: Rollout, delta: np.ndarray, start: int = half) -> Rollout:
+        f = r.features.astype(np.float64).copy()
+        f[start:] += delta
+        return replace(r, features=f.astype(np.float32))
+
+    def max_score(r: Rollout) -> float:
+        return float(np.max(det.score(r)))
+
+    def auroc(altered: list[Rollout]) -> float:
+        base = [max_score(r) for r in held]
+        return float(roc_auc_score([0] * len(base) + [1] * len(altered), base + [max_score(r) for r in altered]))
+
+    direction = rng.choice([-1.0, 1.0], dim)
+    distances = [max_score(changed(held[0], k * sigma * direction)) for k in (1, 3, 10, 100)]
+    early = [int(np.argmax(det.score(r))) < early_steps for r in held]
+    context_shift = np.zeros(dim)
+    context_shift[:context] = 3 * sigma[:context]
+    return {
+        "distance_scores": distances,
+        "monotone": bool(np.all(np.diff(distances) > 0)),
+        "shift_auroc": auroc([changed(r, sigma * rng.choice([-1.0, 1.0], dim)) for r in held]),
+        "jitter_auroc": auroc([changed(r, sigma * rng.normal(size=(steps - half, dim))) for r in held]),
+        "context_auroc": auroc([changed(r, context_shift * rng.choice([-1.0, 1.0], dim), start=0) for r in held]),
+        "early_max_fraction": float(np.mean(early)),
+    }

@@ -196,7 +196,7 @@ class FailGuard(Detector):
         pos_valid = windows(std([positives[i] for i in valid_idx]), [0] * len(valid_idx), cfg, self.k_hidden)
         real_fail = windows(std(failures), [1] * len(failures), cfg, self.k_hidden) if cfg.train_on == "mixed" else None
 
-        net = FailGuardNet(train[0].features.shape[1], cfg)
+        net = self._make_net(train[0].features.shape[1])
         opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         # a fixed validation batch: held-out successes and their augmentations
         vgen = torch.Generator().manual_seed(self.seed + 1)
@@ -237,6 +237,9 @@ class FailGuard(Detector):
         self.train_seconds = time.perf_counter() - start
 
     _trajectories = _Trajectories  # the training-window sampler and its negatives
+
+    def _make_net(self, feature_dim: int) -> FailGuardNet:
+        return FailGuardNet(feature_dim, self.cfg)
 
     def _selection_criterion(self, net, valid: _Trajectories, record: dict) -> float:
         """What early stopping minimises: the held-out windows' loss."""

@@ -15,9 +15,10 @@ if TYPE_CHECKING:
 
 
 class FailGuardNet(nn.Module):
-    def __init__(self, feature_dim: int, cfg: FailGuardConfig):
+    def __init__(self, feature_dim: int, cfg: FailGuardConfig, squash: float = 0.0):
         super().__init__()
         self.window = cfg.window
+        self.squash = float(squash)  # > 0: inputs pass through squash * tanh(x / squash) first
         self.input_map = nn.Linear(feature_dim, cfg.hidden_dim)
         self.position = nn.Embedding(cfg.window, cfg.hidden_dim)
         layer = nn.TransformerEncoderLayer(cfg.hidden_dim, cfg.heads, cfg.ffn_dim, cfg.dropout, batch_first=True,
@@ -31,6 +32,8 @@ class FailGuardNet(nn.Module):
         """x: (B, L, D) windows starting at position 0 -> (B, L, hidden) causal embeddings: the
         output at position p depends on steps 0..p only, so right-padding never leaks."""
         length = x.shape[1]
+        if self.squash > 0:
+            x = self.squash * torch.tanh(x / self.squash)
         h = self.input_map(x) + self.position.weight[:length]
         return self.norm(self.transformer(h, mask=self.causal[:length, :length], is_causal=True))
 

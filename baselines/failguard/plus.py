@@ -12,6 +12,10 @@ standardised [h, a]; what differs, each a switch with its own ablation (`ABLATIO
   scale_min/max   each negative's noise is scaled by a factor drawn log-uniformly from
                   [scale_min, scale_max], so negatives cover near and far from the data, not only
                   the thin shell at one σ.
+  squash          inputs pass through squash·tanh(x/squash) (standardised units): the net's final
+                  LayerNorm makes it blind to scale far from the data (its score fell from 0.98 at
+                  1 σ to 0.50 at 100 σ on synthetic trajectories); squashed, a step far away looks
+                  like the far edge of the training negatives and keeps a high score.
   pad_start       a window at the start of an episode is padded with copies of its first step, so
                   every window the net sees, in training and scoring, is `window` steps long
                   (short windows scored high and decided many rollouts' maxima).
@@ -40,6 +44,7 @@ ABLATIONS_PLUS: dict[str, dict] = {
     "no_offsets": {"offset_fraction": 0.0},
     "single_scale": {"scale_max": 1.0},
     "no_start_padding": {"pad_start": False},
+    "no_squash": {"squash": 0.0},
     "select_on_loss": {"select_on": "loss"},
 }
 
@@ -52,6 +57,7 @@ class FailGuardPlusConfig(FailGuardConfig):
     scale_max: float = 4.0
     dims_fraction: float = 1.0  # each negative perturbs this share of the dimensions (at least one)
     pad_start: bool = True
+    squash: float = 6.0  # inputs pass through squash x tanh(x / squash): far from the data looks like its edge
     distance_weight: float = 0.0  # adds w x (squared Mahalanobis distance of the step / its training median)
     select_on: str = "trajectories"
     validation_copies: int = 2  # perturbed copies of each held-out success per kind (shift, jitter)
@@ -105,6 +111,11 @@ class FailGuardPlus(FailGuard):
     ablations = ABLATIONS_PLUS
     _config_class = FailGuardPlusConfig
     _trajectories = _PlusTrajectories
+
+    def _make_net(self, feature_dim: int):
+        from fgbench.baselines.failguard.net import FailGuardNet
+
+        return FailGuardNet(feature_dim, self.cfg, squash=self.cfg.squash)
 
     # -- the distance term ----------------------------------------------------------------------
     def fit(self, train) -> None:
