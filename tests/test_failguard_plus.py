@@ -36,7 +36,7 @@ def test_between_trajectory_spread_perturbs_dimensions_constant_within_the_episo
 
 def test_offset_negatives_hold_one_draw_over_the_window_and_jitter_does_not():
     _, held = _negatives(FailGuardPlusConfig(offset_fraction=1.0))
-    assert torch.allclose(held, held[:, :, :1].expand_as(held))
+    assert torch.allclose(held, held[:, :, :1].expand_as(held), atol=1e-5)  # x + noise - x: float32 rounding
     _, jitter = _negatives(FailGuardPlusConfig(offset_fraction=0.0))
     assert float((jitter[:, :, 1:] - jitter[:, :, :1]).abs().mean()) > 0.1
 

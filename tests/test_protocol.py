@@ -108,14 +108,14 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     result = CliRunner().invoke(app, ["run", "--task", "lift", "--profile", "smoke", "--workers", "1"],
                                 env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
-    assert "fitting 9 detector x seed pairs" in result.output
+    assert "fitting 10 detector x seed pairs" in result.output
     # the run log says where the time went: policy training, each rollout set, the fits
     (log,) = (tmp_path / "results" / "smoke" / "logs").glob("run-*.log")
     logged = log.read_text()
     assert "done  train policy lift/low_dim" in logged and "done  detection lift/low_dim (" in logged
-    assert "fitting 9 detector x seed pairs" in logged and "finished after" in logged
+    assert "fitting 10 detector x seed pairs" in logged and "finished after" in logged
     df = pd.read_csv(tmp_path / "results" / "smoke" / "detection.csv")
-    ran = {"failguard", "deep_svdd", "lstm_ed", "simplenet", "mahalanobis", "knn", "episode_length", "random"}
+    ran = {"failguard", "failguard_plus", "deep_svdd", "lstm_ed", "simplenet", "mahalanobis", "knn", "episode_length", "random"}
     assert set(df.detector) == ran | {"anomalyclip"}
     pooled = df[(df.pool == "pooled") & (df.metric == "auroc")]
     assert set(pooled.detector) == ran  # one row per detector that ran

@@ -51,10 +51,11 @@ ABLATIONS_PLUS: dict[str, dict] = {
 
 @dataclass(frozen=True)
 class FailGuardPlusConfig(FailGuardConfig):
-    between_spread: float = 1.0
+    # chosen on a development split (docs/experiments.md, "failguard_plus"), never on test rollouts
+    between_spread: float = 0.3
     offset_fraction: float = 0.5
     scale_min: float = 1.0
-    scale_max: float = 4.0
+    scale_max: float = 2.0
     dims_fraction: float = 1.0  # each negative perturbs this share of the dimensions (at least one)
     pad_start: bool = True
     squash: float = 6.0  # inputs pass through squash x tanh(x / squash): far from the data looks like its edge
