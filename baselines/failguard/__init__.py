@@ -43,5 +43,5 @@ from fgbench.baselines.failguard.detector import (CONTRASTIVE_KINDS, NOISE_KINDS
 from fgbench.baselines.failguard.net import FailGuardNet, infonce_loss, supcon_loss
 from fgbench.baselines.failguard.plus import ABLATIONS_PLUS, FailGuardPlus, FailGuardPlusConfig
 
-__all__ = ["ABLATIONS", "ABLATIONS_PLUS", "CONTRASTIVE_KINDS", "NOISE_KINDS", "TRAIN_ON", "FailGuard", "FailGuardConfig", "FailGuardNet",
-           "FailGuardPlus", "FailGuardPlusConfig", "infonce_loss", "supcon_loss"]
+__all__ = ["ABLATIONS", "ABLATIONS_PLUS", "CONTRASTIVE_KINDS", "NOISE_KINDS", "TRAIN_ON", "FailGuard", "FailGuardConfig",
+           "FailGuardNet", "FailGuardPlus", "FailGuardPlusConfig", "infonce_loss", "supcon_loss"]
