@@ -12,7 +12,7 @@ again. At most `max_restarts` (2) restarts: an episode fails only if all its att
     restart        happens only after an alarm; a timed-out attempt ends the episode (the monitor
                    never fired, so nothing triggers a restart), and so does an alarm on the last attempt
     tau            the detection protocol's threshold: split-conformal at level alpha over the
-                   calibration successes (`detection.fit_and_calibrate`), never tuned on restarts
+                   calibration successes (`common.fit_and_calibrate`), never tuned on restarts
     no monitor     the same episode seed run once to the horizon without stopping (attempt 0
                    unstopped); success without monitor is its outcome
     false stop     a stopped attempt that would have succeeded: the attempt is re-run with the same

@@ -11,7 +11,7 @@ and each detector's own, drawn by its `figures` hook (fgbench.figures) from its 
 
 Nothing here collects a rollout or fits a detector. Every input is found by the key its protocol
 stored it under: the per-step test scores of a results row by its rollout-file hashes
-(`detection.scores_path`), rollout files by their content hash, a fitted detector by the key
+(`common.scores_path`), rollout files by their content hash, a fitted detector by the key
 `calibrated_detector` caches it under. A figure whose inputs are not in the cache is not drawn;
 the page says which command makes them. The tables are the leaderboard's (fgbench.leaderboard).
 """

@@ -75,7 +75,7 @@ def find_rollout_file(task: str, modality: str, file_hash: str) -> Path | None:
 
 def detector_pickle(task: str, modality: str, detector: str, seed: int, files: dict, config: dict,
                     alpha: float) -> Path:
-    """Where `detection.calibrated_detector` caches the fitted detector of these rollouts."""
+    """Where `common.calibrated_detector` caches the fitted detector of these rollouts."""
     from fgbench.protocols.common import detector_path
 
     return detector_path(task, modality, detector, seed, files, config, alpha)
