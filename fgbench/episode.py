@@ -1,7 +1,8 @@
 """The one episode loop: a policy acting in an environment under at most one disturbance.
 
 Rollout collection (fgbench.rollout) and restart attempts (fgbench.protocols.restart) both run it,
-so a recorded rollout and a monitored attempt with the same seed take the same steps. Per step t:
+so a recorded rollout and a monitored attempt with the same seed take the same steps. The policy
+is reset first (a recurrent policy's state starts from zero); then, per step t:
 
     1. a displacement due at t happens first (the observations are refreshed),
     2. the policy acts on the observation: (action, h),
@@ -30,6 +31,7 @@ class EpisodeEnv(Protocol):
 
 
 class EpisodePolicy(Protocol):
+    def reset(self) -> None: ...  # a new episode: a recurrent policy's state starts from zero
     def act(self, obs: dict) -> tuple[np.ndarray, np.ndarray]: ...  # -> (action, h)
 
 
@@ -57,6 +59,7 @@ def run_steps(env: EpisodeEnv, policy: EpisodePolicy, obs: dict, disturbance: Di
     returns the number of actions executed. See the module docstring for the order within a step."""
     rng = noise_rng(seed)
     d = disturbance
+    policy.reset()
     for t in range(horizon):
         if d is not None and d.kind == "displace" and t == d.start:
             obs = env.displace(d)

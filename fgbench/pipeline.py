@@ -33,6 +33,17 @@ POLICY_DEFAULTS = {
     "low_dim": dict(steps=5000, batch_size=256),
     "image": dict(steps=3000, batch_size=64, aux_keys=("object",)),
 }
+# What `policy_class = "bc_rnn"` changes on top of them: robomimic's BC-RNN shape (a 2-layer LSTM
+# straight on the inputs, a linear action head, 10-step windows, batches of 100 windows, of 16 for
+# images), with 256 LSTM units where robomimic has 400: a training step costs ~2.7x less on one CPU
+# core (docs/experiments.md).
+POLICY_CLASS_DEFAULTS = {
+    "bc": {"low_dim": {}, "image": {}},
+    "bc_rnn": {
+        "low_dim": dict(hidden_dim=256, encoder_sizes=(), decoder_sizes=(), batch_size=100),
+        "image": dict(hidden_dim=256, encoder_sizes=(), decoder_sizes=(), batch_size=16),
+    },
+}
 
 
 def policy_config(task: str, modality: str, **overrides) -> PolicyConfig:
@@ -46,7 +57,11 @@ def policy_config(task: str, modality: str, **overrides) -> PolicyConfig:
     if bad:
         raise SpecError(f"{spec.source or task}: [policy.{modality}] has unknown key(s) {bad}; allowed: "
                         f"{sorted(set(PolicyConfig.__dataclass_fields__) - fixed)}")
-    params = {**POLICY_DEFAULTS[modality], **task_params, **overrides}
+    policy_class = overrides.get("policy_class", task_params.get("policy_class", "bc"))
+    if policy_class not in POLICY_CLASS_DEFAULTS:
+        raise SpecError(f"policy_class {policy_class!r} is not one of {tuple(POLICY_CLASS_DEFAULTS)}")
+    params = {**POLICY_DEFAULTS[modality], **POLICY_CLASS_DEFAULTS[policy_class][modality], **task_params,
+              **overrides}
     params = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}  # TOML gives lists
     return PolicyConfig(task=task, modality=modality, obs_keys=tuple(mod.obs_keys), image_keys=image_keys,
                         action_dim=action_dim, image_size=mod.image_size, **params)

@@ -4,7 +4,16 @@
                          baselines read, together with
     a = decode(h)        the action (tanh-bounded, as the OSC_POSE controller takes it).
 
-low_dim: an MLP over robomimic's low-dim keys, standardised with the demos' statistics.
+Two policy classes (`PolicyConfig.policy_class`), both over the same inputs:
+    bc      an MLP encoder: h depends on the current observation only.
+    bc_rnn  robomimic's BC-RNN: an LSTM over the observation sequence, h its top layer's output.
+            As in robomimic, it trains on `seq_len`-step windows of the demos starting from a zero
+            state, and at run time its state is carried from step to step and reset at the episode
+            start and every `seq_len` steps, so a rollout sees the state lengths it was trained on.
+            The decoder is a linear head on h (robomimic's default actor has no hidden layers).
+
+Inputs:
+low_dim: robomimic's low-dim keys, standardised with the demos' statistics.
 image:   per camera a small conv trunk with spatial softmax (keypoints), concatenated with the
          standardised proprioception, then an MLP. It is smaller than robomimic's ResNet-18 trunk
          because that trunk trains too slowly on two CPU cores to be rerun by users.
@@ -39,6 +48,7 @@ class PolicyConfig:
     task: str
     modality: str
     obs_keys: tuple[str, ...]  # low-dim keys (proprioception, and object state for low_dim)
+    policy_class: str = "bc"  # "bc" (MLP) or "bc_rnn" (LSTM); see the module docstring
     image_keys: tuple[str, ...] = ()
     action_dim: int = 7
     encoder_sizes: tuple[int, ...] = (256, 256)
@@ -64,8 +74,14 @@ class PolicyConfig:
     select_every: int = 0
     select_candidates: int = 3
     select_rollouts: int = 20
+    # bc_rnn only: LSTM layers, and the training windows' length = the run-time reset interval
+    rnn_layers: int = 2
+    seq_len: int = 10
 
     def __post_init__(self):
+        if self.policy_class not in POLICY_CLASSES:
+            raise FgbenchError(f"policy_class {self.policy_class!r} is not one of {tuple(POLICY_CLASSES)}; "
+                               "set it in the task file's [policy.<modality>] table or the profile's policy_config")
         if self.lr_schedule not in LR_SCHEDULES:
             raise FgbenchError(f"lr_schedule {self.lr_schedule!r} is not one of {LR_SCHEDULES}")
         for name in ("select_every", "select_candidates", "select_rollouts"):
@@ -83,6 +99,8 @@ class PolicyConfig:
             del d["lr_schedule"]
         if not self.select_every:
             del d["select_every"], d["select_candidates"], d["select_rollouts"]
+        if self.policy_class == "bc":
+            del d["policy_class"], d["rnn_layers"], d["seq_len"]
         return d
 
     @property
@@ -183,9 +201,15 @@ class BCPolicy(nn.Module):
         inputs = self._inputs(obs)
         out = {"action": F.mse_loss(self.decode(self.encoder(inputs)), actions, reduction=reduction)}
         if self.aux_head is not None:
-            target = torch.cat([self._standardise(obs, k) for k in self.config.aux_keys], dim=-1)
-            out["aux"] = F.mse_loss(self.aux_head(inputs), target, reduction=reduction)
+            out["aux"] = self._aux_loss(obs, inputs, reduction)
         return out
+
+    def _aux_loss(self, obs, inputs, reduction):
+        target = torch.cat([self._standardise(obs, k) for k in self.config.aux_keys], dim=-1)
+        return F.mse_loss(self.aux_head(inputs), target, reduction=reduction)
+
+    def reset(self) -> None:
+        """A new episode starts (the MLP keeps no state)."""
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -193,6 +217,13 @@ class BCPolicy(nn.Module):
         batch = {k: torch.as_tensor(np.asarray(obs[k]))[None] for k in (*self.config.obs_keys, *self.config.image_keys)}
         h = self.encode(batch)
         return self.decode(h)[0].numpy().astype(np.float64), h[0].numpy()
+
+    @torch.no_grad()
+    def episode_features(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(h, a) of every step of one episode, obs: key -> (T, ...): what `act` gives step by
+        step from `reset` (up to float summation order), in one batched pass."""
+        h = self.encode(obs)
+        return h, self.decode(h)
 
     @property
     def feature_dim(self) -> int:
@@ -216,6 +247,78 @@ class BCPolicy(nn.Module):
         return Path(path)
 
 
+class BCRNNPolicy(BCPolicy):
+    """robomimic's BC-RNN (module docstring): the inputs, through the optional `encoder_sizes` MLP,
+    into an LSTM whose top-layer output is h."""
+
+    def __init__(self, config: PolicyConfig, obs_dims: dict[str, int], stats: dict[str, tuple[np.ndarray, np.ndarray]]):
+        super().__init__(config, obs_dims, stats)
+        in_dim = self.encoder[0].in_features
+        self.encoder = mlp([in_dim, *config.encoder_sizes], final_act=True)  # empty sizes: the identity
+        rnn_in = config.encoder_sizes[-1] if config.encoder_sizes else in_dim
+        self.rnn = nn.LSTM(rnn_in, config.hidden_dim, num_layers=config.rnn_layers, batch_first=True)
+        self.reset()
+
+    def _sequence_inputs(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """obs: key -> (B, T, ...) -> the inputs (B, T, D), each step through the same trunks."""
+        b, t = next(iter(obs.values())).shape[:2]
+        flat = {k: v.reshape(b * t, *v.shape[2:]) for k, v in obs.items()}
+        return self._inputs(flat).view(b, t, -1)
+
+    def encode_sequence(self, obs: dict[str, torch.Tensor], state=None) -> tuple[torch.Tensor, tuple]:
+        """obs: key -> (B, T, ...) -> (h (B, T, K), the LSTM state after the last step);
+        state None: a zero state, as at an episode start."""
+        h, state = self.rnn(self.encoder(self._sequence_inputs(obs)), state)
+        return h, state
+
+    def encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """One step from a zero state, per batch row (B, ...) -> (B, K): what h is at an episode's first step."""
+        return self.encode_sequence({k: v[:, None] for k, v in obs.items()})[0][:, 0]
+
+    def losses(self, obs: dict[str, torch.Tensor], actions: torch.Tensor, reduction: str = "mean") -> dict:
+        """Training losses on windows: obs key -> (B, T, ...), actions (B, T, A), each window from a zero state."""
+        inputs = self._sequence_inputs(obs)
+        h, _ = self.rnn(self.encoder(inputs))
+        out = {"action": F.mse_loss(self.decode(h), actions, reduction=reduction)}
+        if self.aux_head is not None:
+            out["aux"] = self._aux_loss(obs, inputs, reduction)
+        return out
+
+    def reset(self) -> None:
+        self._state, self._steps = None, 0
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """One step: numpy obs -> (action, h); the state starts from zero every seq_len steps."""
+        if self._steps % self.config.seq_len == 0:
+            self._state = None
+        batch = {k: torch.as_tensor(np.asarray(obs[k]))[None, None] for k in (*self.config.obs_keys, *self.config.image_keys)}
+        h, self._state = self.encode_sequence(batch, self._state)
+        self._steps += 1
+        h = h[0, 0]
+        return self.decode(h).numpy().astype(np.float64), h.numpy()
+
+    @torch.no_grad()
+    def episode_features(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        chunks, _ = _episode_windows({k: v for k, v in obs.items()}, self.config.seq_len)
+        length = next(iter(obs.values())).shape[0]
+        h = self.encode_sequence(chunks)[0].reshape(-1, self.config.hidden_dim)[:length]
+        return h, self.decode(h)
+
+
+POLICY_CLASSES = {"bc": BCPolicy, "bc_rnn": BCRNNPolicy}
+
+
+def _episode_windows(arrays: dict, length: int) -> tuple[dict, int]:
+    """One episode's arrays (T, ...) cut into consecutive windows (ceil(T / length), length, ...),
+    the last padded by repeating the final step (robomimic pads its training windows this way);
+    also returns T."""
+    t = next(iter(arrays.values())).shape[0]
+    n = -(-t // length)
+    idx = torch.clamp(torch.arange(n * length), max=t - 1)
+    return {k: torch.as_tensor(v)[idx].reshape(n, length, *v.shape[1:]) for k, v in arrays.items()}, t
+
+
 def load_policy(path: str | Path) -> BCPolicy:
     path = Path(path)
     if not path.is_file():
@@ -230,7 +333,7 @@ def load_policy(path: str | Path) -> BCPolicy:
     config = PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
     dims = payload["obs_dims"]
     dummy = {k: (np.zeros(dims[k]), np.ones(dims[k])) for k in (*config.obs_keys, *config.aux_keys)}
-    policy = BCPolicy(config, dims, dummy)
+    policy = POLICY_CLASSES[config.policy_class](config, dims, dummy)
     policy.load_state_dict(payload["state_dict"])
     policy.eval()
     policy.extra = payload["extra"]
@@ -292,13 +395,18 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
     for k in obs_dims:
         x = _stack(train, k).astype(np.float64)
         stats[k] = (x.mean(0), np.maximum(x.std(0), 1e-3))
-    policy = BCPolicy(config, obs_dims, stats)
+    policy = POLICY_CLASSES[config.policy_class](config, obs_dims, stats)
 
     keys = (*config.obs_keys, *config.image_keys, *config.aux_keys)
     data = {k: torch.as_tensor(_stack(train, k)) for k in keys}
     actions = torch.as_tensor(np.concatenate([ep.actions for ep in train]), dtype=torch.float32)
-    vdata = {k: torch.as_tensor(_stack(valid, k)) for k in keys} if valid else None
-    vactions = torch.as_tensor(np.concatenate([ep.actions for ep in valid]), dtype=torch.float32) if valid else None
+    windows = config.policy_class == "bc_rnn"
+    if windows:
+        # the last index of each step's episode: a window starting near the end is padded with it
+        lengths = [len(ep.actions) for ep in train]
+        episode_end = torch.as_tensor(np.repeat(np.cumsum(lengths) - 1, lengths))
+        offsets = torch.arange(config.seq_len)
+    vdata, vactions = _validation_split(valid, keys, config) if valid else (None, None)
     opt = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.steps) \
         if config.lr_schedule == "cosine" else None
@@ -309,10 +417,13 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
     running = 0.0
     for step in range(1, config.steps + 1):
         idx = torch.randint(0, n, (min(config.batch_size, n),), generator=gen)
+        if windows:  # (B, seq_len): windows starting at the sampled steps
+            idx = torch.minimum(idx[:, None] + offsets, episode_end[idx][:, None])
         batch = {k: data[k][idx] for k in keys}
         if config.shift_augment:
             for k in config.image_keys:
-                batch[k] = _random_shift(batch[k], config.shift_augment, gen)
+                frames = batch[k].flatten(0, idx.dim() - 1)  # every frame shifted on its own
+                batch[k] = _random_shift(frames, config.shift_augment, gen).view(batch[k].shape)
         losses = policy.losses(batch, actions[idx])
         loss = losses["action"] + config.aux_weight * losses["aux"] if "aux" in losses else losses["action"]
         opt.zero_grad()
@@ -340,16 +451,29 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
                        torch.get_num_threads())
 
 
+def _validation_split(valid: list[Episode], keys: tuple[str, ...], config: PolicyConfig):
+    """The validation episodes as the policy meets them: every step (bc), or each episode cut into
+    the consecutive windows a rollout resets between (bc_rnn; the last one padded)."""
+    actions = [torch.as_tensor(ep.actions, dtype=torch.float32) for ep in valid]
+    if config.policy_class == "bc":
+        return {k: torch.as_tensor(_stack(valid, k)) for k in keys}, torch.cat(actions)
+    cut = [_episode_windows({**{k: ep.obs[k] for k in keys}, "_actions": a}, config.seq_len)[0]
+           for ep, a in zip(valid, actions)]
+    data = {k: torch.cat([c[k] for c in cut]) for k in keys}
+    return data, torch.cat([c["_actions"] for c in cut])
+
+
 @torch.no_grad()
 def _eval_losses(policy: BCPolicy, data, actions, batch: int = 1024) -> dict[str, float]:
-    """Mean per-element losses over a whole split (validation)."""
+    """Mean per-element losses over a whole split (validation); `batch` counts steps."""
     policy.eval()
     totals: dict[str, float] = {}
+    batch = max(1, batch // (actions.shape[1] if actions.dim() == 3 else 1))
     for i in range(0, len(actions), batch):
         losses = policy.losses({k: v[i:i + batch] for k, v in data.items()}, actions[i:i + batch], reduction="sum")
         for name, value in losses.items():
             totals[name] = totals.get(name, 0.0) + value.item()
     policy.train()
     aux_dim = sum(policy.obs_dims[k] for k in policy.config.aux_keys)
-    sizes = {"action": actions.shape[1], "aux": aux_dim}
-    return {name: total / (len(actions) * sizes[name]) for name, total in totals.items()}
+    sizes = {"action": actions.shape[-1], "aux": aux_dim}
+    return {name: total / (actions.shape[:-1].numel() * sizes[name]) for name, total in totals.items()}

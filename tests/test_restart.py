@@ -52,6 +52,9 @@ class FakeEnv:
 
 
 class FakePolicy:
+    def reset(self):
+        pass
+
     def act(self, obs):
         return np.zeros(3), obs["state"].copy()  # h = (seed, t): the monitor can read both
 
