@@ -247,6 +247,9 @@ def train_policy(
     demos: Optional[int] = typer.Option(None, help="Expert demos to train on (generated if not cached; "
                                         "default: the task file's [demos] n, else 50)."),
     steps: Optional[int] = typer.Option(None, help="Gradient steps (default per modality)."),
+    policy_class: Optional[str] = typer.Option(None, "--policy-class", help="bc (MLP) or bc_rnn (robomimic's "
+                                               "BC-RNN) (default: the task file's, else bc)."),
+    seed: Optional[int] = typer.Option(None, help="Training seed (default 0); a profile's policy_seeds are 0..N-1."),
     evaluate: int = typer.Option(50, "--eval", help="Seeded rollouts per variant for evaluation (0 = skip)."),
     variant: Optional[List[str]] = typer.Option(None, "--variant", "-v", help="Variants to evaluate (default: all)."),
     workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
@@ -255,7 +258,7 @@ def train_policy(
     """Train a BC policy (encoder/decoder split), checkpoint it, and evaluate it -> results/policies.csv."""
     from fgbench.pipeline import ensure_policy, evaluate_policy
 
-    overrides = {"steps": steps} if steps else {}
+    overrides = {k: v for k, v in (("steps", steps), ("policy_class", policy_class), ("seed", seed)) if v is not None}
     path = _guard(ensure_policy, task, modality, n_demos=demos, workers=workers, force=force,
                   log=lambda m: console.print(f"  {m}", highlight=False), **overrides)
     console.print(f"policy: {path}", highlight=False)

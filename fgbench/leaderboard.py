@@ -21,7 +21,8 @@ import pandas as pd
 from fgbench.cache import atomic_path
 from fgbench.errors import FgbenchError
 from fgbench.protocols.base import protocols_in_order
-from fgbench.tables import fmt, table
+from fgbench.results import read_table
+from fgbench.tables import fmt, policy_count, table
 
 
 def paper_reference() -> dict:
@@ -33,7 +34,7 @@ def _load(results: Path, profile: str, name: str) -> pd.DataFrame | None:
     if not path.exists():
         return None
     try:
-        return pd.read_csv(path)
+        return read_table(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise FgbenchError(f"{path} is not a readable results table ({exc}); regenerate it with `fgbench run`") from exc
 
@@ -47,18 +48,18 @@ def _policies_section(results: Path) -> list[str]:
         rows = [[r.task, f"{r.successes}/{r.episodes}", fmt(r.success_rate, digits=2)] for r in e.itertuples()]
         out += ["### Scripted experts (in-domain, demonstrations)", "", *table(["task", "successes", "rate"], rows), ""]
     if policies.exists():
-        p = pd.read_csv(policies)
-        rows = [[r.task, r.modality, r.variant, f"{r.successes}/{r.rollouts}", fmt(r.success_rate, digits=2),
-                 str(r.n_demos), str(r.train_steps), _checkpoint(r), f"{r.train_seconds / 60:.1f}",
-                 f"{r.rollout_steps_per_s_per_worker:.0f}"]
-                for r in p.sort_values(["task", "modality", "variant"]).itertuples()]
+        p = read_table(policies)
+        rows = [[r.task, r.modality, r.policy_class, str(r.policy_seed), r.variant, f"{r.successes}/{r.rollouts}",
+                 fmt(r.success_rate, digits=2), str(r.n_demos), str(r.train_steps), _checkpoint(r),
+                 f"{r.train_seconds / 60:.1f}", f"{r.rollout_steps_per_s_per_worker:.0f}"]
+                for r in p.sort_values(["task", "modality", "policy_class", "policy_seed", "variant"]).itertuples()]
         out += ["### Behaviour-cloning policies (rollouts stop at success)", "",
                 "Training time and rollout speed were measured on the 2-core CPU machine that made the row, "
                 "usually with other jobs running beside it.", "",
                 "checkpoint: the last training step, or the step that checkpoint selection picked "
                 "(its in-domain rollouts per candidate step, on seeds disjoint from these).", "",
-                *table(["task", "modality", "variant", "successes", "rate", "demos", "train steps", "checkpoint",
-                         "train min", "rollout steps/s/worker"], rows), ""]
+                *table(["task", "modality", "policy", "training seed", "variant", "successes", "rate", "demos",
+                        "train steps", "checkpoint", "train min", "rollout steps/s/worker"], rows), ""]
     return (["## Experts and policies", ""] + out) if out else []
 
 
@@ -87,25 +88,28 @@ def _provenance(frames: dict[str, pd.DataFrame]) -> list[str]:
         policies = _policies_used(df)
         if policies:
             out.append("- policy checkpoints (file hash): " + "; ".join(
-                f"{task}/{modality} `{'`, `'.join(sorted(hashes))}`" for (task, modality), hashes in sorted(policies.items())))
+                f"{task}/{modality}{f' policy seed {seed}' if seed else ''} `{'`, `'.join(sorted(hashes))}`"
+                for (task, modality, seed), hashes in sorted(policies.items())))
         out.append("")
     return out
 
 
-def _policies_used(df: pd.DataFrame) -> dict[tuple[str, str], set[str]]:
-    """(task, modality) -> hashes of the policy checkpoints whose rollouts the rows were computed on."""
+def _policies_used(df: pd.DataFrame) -> dict[tuple[str, str, int], set[str]]:
+    """(task, modality, policy seed) -> hashes of the policy checkpoints whose rollouts the rows
+    were computed on."""
     import json
 
     if "rollout_files" not in df or "task" not in df or "modality" not in df:
         return {}
-    out: dict[tuple[str, str], set[str]] = {}
-    for (task, modality, files), _ in df.groupby(["task", "modality", "rollout_files"], dropna=True):
+    out: dict[tuple[str, str, int], set[str]] = {}
+    for (task, modality, policy_seed, files), _ in df.groupby(["task", "modality", "policy_seed", "rollout_files"],
+                                                              dropna=True):
         try:
             policy = json.loads(files).get("policy")
         except (TypeError, ValueError, AttributeError):
             continue
         if policy:
-            out.setdefault((task, modality), set()).add(policy)
+            out.setdefault((task, modality, int(policy_seed)), set()).add(policy)
     return out
 
 
@@ -117,21 +121,22 @@ def _policy_mismatches(frames: dict[str, pd.DataFrame]) -> list[str]:
         for cell, hashes in _policies_used(df).items():
             used.setdefault(cell, {})[name] = hashes
     out = []
-    for (task, modality), by_table in sorted(used.items()):
+    for (task, modality, seed), by_table in sorted(used.items()):
         if len(set().union(*by_table.values())) > 1:
             detail = "; ".join(f"`{n}` {', '.join(sorted(h))}" for n, h in by_table.items())
-            out.append(f"> **Note:** the {task}/{modality} tables come from different policy checkpoints ({detail}); "
+            which = f"{task}/{modality}" + (f" (policy seed {seed})" if seed else "")
+            out.append(f"> **Note:** the {which} tables come from different policy checkpoints ({detail}); "
                        "rerun the older tables (`fgbench run --all`) before comparing them.")
     return out + ([""] if out else [])
 
 
 def _thresholds(protocol, df: pd.DataFrame) -> dict[tuple, float]:
-    """(task, modality, detector, seed) -> the calibrated threshold a table's rows used (those rows
-    the protocol says are the detection protocol's fit)."""
+    """(task, modality, policy seed, detector, seed) -> the calibrated threshold a table's rows used
+    (those rows the protocol says are the detection protocol's fit)."""
     if "metric" not in df or "seed" not in df:
         return {}
     out = {}
-    for key, values in protocol.thresholds(df).groupby(["task", "modality", "detector", "seed"])["value"]:
+    for key, values in protocol.thresholds(df).groupby(["task", "modality", "policy_seed", "detector", "seed"])["value"]:
         out[key] = float(values.iloc[0])
     return out
 
@@ -147,7 +152,7 @@ def _fit_mismatches(frames: dict[str, pd.DataFrame]) -> list[str]:
         for key, tau in _thresholds(protocols[name], df).items():
             by_key.setdefault(key, {})[name] = tau
     stale: dict[tuple[str, str], set[str]] = {}
-    for (task, modality, detector, seed), taus in sorted(by_key.items()):
+    for (task, modality, _, detector, seed), taus in sorted(by_key.items()):
         values = list(taus.values())
         # CSV round trips keep ~15 digits; inf == inf; two NaN thresholds (no fit) agree
         same = all(math.isclose(v, values[0], rel_tol=1e-9) or (math.isnan(v) and math.isnan(values[0]))
@@ -180,6 +185,12 @@ def build(results: Path, profile: str) -> str:
         "excluded) in a pool with at least 20 failures and 20 successes. The paper's values are context: it used "
         "robomimic's human demonstrations and other policies.", "",
     ]
+    policies = max(policy_count(df) for df in frames.values())
+    if policies > 1:
+        lines += [f"Each cell has up to {policies} policies, trained on the same demos with different seeds, each "
+                  "rolled out on the same seeded episodes: a score is the mean over policies of each policy's mean "
+                  "over detector seeds, ± the std over policies; in brackets, the std over detector seeds within a "
+                  "policy. Failure and success counts add up every policy's rollouts.", ""]
     lines += _policy_mismatches(frames)
     lines += _fit_mismatches(frames)
     for p in protocols:

@@ -179,6 +179,9 @@ def _selection_summary(extra: dict) -> tuple[object, str]:
     return int(extra["selected_step"]), " ".join(f"{k}:{v}/{hi - lo + 1}" for k, v in counts.items())
 
 
+POLICIES_KEY = ["task", "modality", "policy_class", "policy_seed", "variant"]  # a row of results/policies.csv
+
+
 def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[str] | None = None, n: int = 50,
                     seed: int = 0, workers: int | None = None, record_frames: bool = False) -> list[dict]:
     """Success rate over `n` seeded rollouts per variant; each variant's row is upserted into
@@ -203,7 +206,8 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
         seconds = sum(episode_seconds(path))
         steps = sum(len(r) for r in rollouts)
         row = {
-            "task": task, "modality": modality, "variant": variant, "rollouts": n, "successes": successes,
+            "task": task, "modality": modality, "policy_class": policy.config.policy_class,
+            "policy_seed": policy.config.seed, "variant": variant, "rollouts": n, "successes": successes,
             "success_rate": round(successes / n, 4), "eval_seeds": f"{seed}-{seed + n - 1}",
             "policy_hash": cache.file_hash(policy_path), "n_demos": policy.extra.get("n_demos"),
             "train_steps": policy.config.steps, "train_seconds": round(train_seconds(policy_path, policy), 1),
@@ -214,6 +218,6 @@ def evaluate_policy(policy_path: Path, task: str, modality: str, variants: list[
             "policy_config_hash": cache.config_hash(policy.config.hashed()),
             **provenance(),
         }
-        upsert_rows(results_dir() / "policies.csv", [row], key=["task", "modality", "variant"])
+        upsert_rows(results_dir() / "policies.csv", [row], key=POLICIES_KEY)
         rows.append(row)
     return rows

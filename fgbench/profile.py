@@ -34,6 +34,9 @@ class Profile:
     horizon: dict = field(default_factory=dict)  # task -> fixed rollout length, if not the task's
     detector_config: dict = field(default_factory=dict)  # detector -> constructor overrides
     policy_config: dict = field(default_factory=dict)  # modality -> PolicyConfig overrides
+    # policies per cell, trained on the same demos with training seeds 0..policy_seeds-1 (added to
+    # a policy_config seed); every protocol runs on each, and tables report the spread over them
+    policy_seeds: int = 1
     # the other protocols `run --all` runs, each on "task/modality" cells
     ablation_cells: tuple[str, ...] = ()  # FailGuard's Table-4 ablations
     ablation_seeds: int = 1
@@ -72,6 +75,8 @@ class Profile:
         profile = cls(**values, source=source)
         for entries in (profile.ablation_cells, profile.restart_cells, profile.timing_cells):
             cls.cells(entries)  # a malformed cell fails when the profile loads, not an hour into a run
+        if not isinstance(profile.policy_seeds, int) or profile.policy_seeds < 1:
+            raise SpecError(f"{source}: policy_seeds must be an integer >= 1 (got {profile.policy_seeds!r})")
         if profile.sim is not None and profile.sim not in ("fast", "reference"):
             raise SpecError(f"{source}: sim {profile.sim!r} unknown; choose from fast, reference")
         return profile

@@ -17,6 +17,26 @@ def results_dir() -> Path:
     return Path(os.environ.get("FGBENCH_RESULTS", "results"))
 
 
+# Key columns added after tables were first written, and what their rows meant: every row before
+# them came from the one policy each cell had, an MLP trained with seed 0.
+COLUMN_DEFAULTS = {"policy_seed": 0, "policy_class": "bc"}
+
+
+def with_defaults(table: pd.DataFrame) -> pd.DataFrame:
+    """`table` with the COLUMN_DEFAULTS columns it lacks (or leaves blank) filled in."""
+    table = table.copy()
+    for column, value in COLUMN_DEFAULTS.items():
+        table[column] = table[column].fillna(value) if column in table else value
+    if "policy_seed" in table:
+        table["policy_seed"] = table["policy_seed"].astype(int)
+    return table
+
+
+def read_table(path: Path) -> pd.DataFrame:
+    """A results table as pandas reads it, with COLUMN_DEFAULTS filled in."""
+    return with_defaults(pd.read_csv(path))
+
+
 def upsert_rows(path: Path, rows: list[dict], key: list[str]) -> pd.DataFrame:
     """Write `rows` into the table at `path`, replacing the rows they supersede, and sort by `key`.
 
@@ -31,7 +51,7 @@ def upsert_rows(path: Path, rows: list[dict], key: list[str]) -> pd.DataFrame:
 def _upsert(path: Path, new: pd.DataFrame, key: list[str]) -> pd.DataFrame:
     match = key[:-2] if key[-2:] == ["pool", "metric"] else key
     if path.exists():
-        old = pd.read_csv(path)
+        old = read_table(path)
         if set(match) <= set(old.columns):
             superseded = set(map(tuple, new[match].astype(str).values))
             old = old[[tuple(r) not in superseded for r in old[match].astype(str).values]]

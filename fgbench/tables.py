@@ -1,7 +1,9 @@
 """Markdown tables from results tables: the helpers every leaderboard section uses.
 
 Nothing here computes a score: values are read from rows a protocol wrote and aggregated as mean ±
-std over detector seeds. Reads pandas only: neither the simulator nor the detectors are imported.
+std (`mean_std`): over detector seeds, or, where a cell has several policies (a profile's
+`policy_seeds`), over policies. Reads pandas only: neither the simulator nor the detectors are
+imported.
 """
 
 from __future__ import annotations
@@ -18,6 +20,38 @@ def fmt(mean: float, std: float | None = None, digits: int = 3) -> str:
     if std is not None and not math.isnan(std):
         text += f" ± {std:.{digits}f}"
     return text
+
+
+def mean_std(rows: pd.DataFrame) -> tuple[float, float, int]:
+    """(mean, std, n) of the rows' `value`s. From one policy: over its detector seeds. From several
+    (`policy_seed`): the mean of each policy's seed mean, and the std of those means over policies,
+    since a second training of a policy moves a score more than a detector seed does."""
+    v = rows.dropna(subset=["value"])
+    if v.empty:
+        return math.nan, math.nan, 0
+    if "policy_seed" in v and v.policy_seed.nunique() > 1:
+        per_policy = v.groupby("policy_seed")["value"].mean()
+        return float(per_policy.mean()), float(per_policy.std()), int(len(v))
+    return float(v.value.mean()), (float(v.value.std()) if len(v) > 1 else math.nan), int(len(v))
+
+
+def seed_std(rows: pd.DataFrame) -> float:
+    """The std over detector seeds within a policy, averaged over the policies that have several."""
+    v = rows.dropna(subset=["value"])
+    by = v.groupby("policy_seed")["value"] if "policy_seed" in v else v.groupby(lambda _: 0)["value"]
+    stds = by.std().dropna()
+    return float(stds.mean()) if len(stds) else math.nan
+
+
+def policy_count(df: pd.DataFrame) -> int:
+    """How many policies the rows come from."""
+    return int(df.policy_seed.nunique()) if "policy_seed" in df and len(df) else 1
+
+
+def and_over_policies(df: pd.DataFrame) -> str:
+    """What a section's "mean over detector seeds" also averages over where cells have several policies."""
+    n = policy_count(df)
+    return "" if n == 1 else f" and over the {n} policies of each cell"
 
 
 def table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -49,19 +83,37 @@ class Cell:
     def __init__(self, df: pd.DataFrame, by: str = "detector"):
         self.df, self.by = df, by
 
+    def _rows(self, key: str, pool: str, metric: str) -> pd.DataFrame:
+        return self.df[(self.df[self.by] == key) & (self.df.pool == pool) & (self.df.metric == metric)]
+
     def stat(self, key: str, pool: str, metric: str) -> tuple[float, float, int]:
-        v = self.df[(self.df[self.by] == key) & (self.df.pool == pool) & (self.df.metric == metric)]["value"]
-        v = v.dropna()
-        if v.empty:
-            return math.nan, math.nan, 0
-        return float(v.mean()), (float(v.std()) if len(v) > 1 else math.nan), int(len(v))
+        """(mean, std, n) of `metric` in `pool` for `key` (`mean_std`)."""
+        return mean_std(self._rows(key, pool, metric))
+
+    @property
+    def policies(self) -> int:
+        return policy_count(self.df)
+
+    def text(self, key: str, pool: str, metric: str) -> str:
+        """`stat` as "mean ± std"; from several policies also the std over detector seeds within a
+        policy: "mean ± std over policies (seeds ± s)"."""
+        mean, std, _ = self.stat(key, pool, metric)
+        text = fmt(mean, std)
+        if self.policies > 1 and text != "–":
+            within = seed_std(self._rows(key, pool, metric))
+            if not math.isnan(within):
+                text += f" (seeds ± {within:.3f})"
+        return text
 
     def counts(self, pool: str) -> tuple[int, int, bool] | None:
+        """(failures, successes, insufficient) of `pool`: summed over the cell's policies, each of
+        which has its own rollouts; insufficient if any policy's pool is."""
         rows = self.df[(self.df.pool == pool) & self.df.n_fail.notna()] if "n_fail" in self.df else self.df.iloc[:0]
         if rows.empty:
             return None
-        r = rows.iloc[0]
-        return int(r.n_fail), int(r.n_success), bool(r.insufficient in (True, "True", 1))
+        rows = rows.drop_duplicates("policy_seed") if "policy_seed" in rows else rows.iloc[:1]
+        return (int(rows.n_fail.sum()), int(rows.n_success.sum()),
+                any(r in (True, "True", 1) for r in rows.insufficient))
 
     def insufficient(self, pool: str) -> bool:
         c = self.counts(pool)

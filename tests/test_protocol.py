@@ -1,5 +1,7 @@
 """Protocol validity: disturbances, fixed-length rollouts, pools, the insufficient flag, sanity detectors."""
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -118,9 +120,13 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     ran = {"failguard", "failguard_plus", "deep_svdd", "lstm_ed", "simplenet", "mahalanobis", "knn", "episode_length", "random"}
     assert set(df.detector) == ran | {"anomalyclip"}
     pooled = df[(df.pool == "pooled") & (df.metric == "auroc")]
-    assert set(pooled.detector) == ran  # one row per detector that ran
+    # the smoke profile's two policies: one row per detector that ran and policy, each policy its own rollouts
+    assert set(pooled.detector) == ran and sorted(pooled.policy_seed.value_counts()) == [len(ran)] * 2
+    policies = {p: {json.loads(f)["policy"] for f in g.rollout_files} for p, g in df.groupby("policy_seed")}
+    assert all(len(h) == 1 for h in policies.values()) and policies[0] != policies[1]
+    assert "done  detection lift/low_dim policy 1 (" in logged
     not_run = df[df.metric == "not_run"]
-    assert list(not_run.detector) == ["anomalyclip"] and not_run.reason.str.contains("weights missing").all()
+    assert list(not_run.detector) == ["anomalyclip"] * 2 and not_run.reason.str.contains("weights missing").all()
     assert {"git_commit", "torch", "robosuite", "rollout_files", "detector_config"} <= set(df.columns)
     assert df[df.metric == "insufficient"].empty and df.insufficient.dropna().astype(bool).any()  # smoke is tiny
     conds = {p.replace("_within", "") for p in df.pool if p.endswith("_within")}
@@ -144,7 +150,7 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
                                      "-d", "failguard", "-d", "lstm_ed"])
     assert refit.exit_code == 0 and "fitting 2 detector x seed pairs" in refit.output, refit.output
     df2 = pd.read_csv(tmp_path / "results_workers2" / "smoke" / "detection.csv")
-    key = ["detector", "pool", "metric"]
+    key = ["policy_seed", "detector", "pool", "metric"]
     values = lambda d: d[d.metric.isin(["auroc", "auprc", "threshold"])].set_index(key).value.sort_index()  # noqa: E731
     pd.testing.assert_series_equal(values(df2), values(df[df.detector.isin(["failguard", "lstm_ed"])]))
     monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results"))
@@ -155,6 +161,11 @@ def test_smoke_run_end_to_end(tmp_path, monkeypatch):
     text = board.read_text()
     assert "### lift / low_dim" in text and "insufficient" in text
     assert df.git_commit.iloc[0] in text  # provenance of every row is shown
+    # two policies, one detector seed: each score is the mean over the policies ± their std
+    assert "Each cell has up to 2 policies" in text and "Pooled test sets of 2 policies" in text
+    knn = pooled[pooled.detector == "knn"].value
+    overview = next(line for line in text.splitlines() if line.startswith("| knn |"))
+    assert f"{knn.mean():.3f} ± {knn.std():.3f}" in overview
 
 
 def test_fit_version_ignores_protocol_edits_that_code_version_sees(monkeypatch):

@@ -15,12 +15,12 @@ from fgbench.errors import UnknownNameError
 from fgbench.profile import Profile
 from fgbench.protocols.base import Job, Protocol, register_protocol
 from fgbench.protocols.common import collect_sets
-from fgbench.tables import Cell, fmt, table
+from fgbench.tables import Cell, table
 from fgbench.taskspec import get_task
 
 ABLATED = "failguard"  # the detector whose paper's ablation table this protocol reproduces
 FULL = "full"
-ABLATION_KEY = ["task", "modality", "ablation", "seed", "pool", "metric"]
+ABLATION_KEY = ["task", "modality", "policy_seed", "ablation", "seed", "pool", "metric"]
 
 
 def declared_ablations() -> dict[str, dict]:
@@ -35,8 +35,10 @@ def ablation_names() -> list[str]:
 
 
 def run_ablation(task: str, modality: str, profile: Profile, ablations: list[str] | None = None,
-                 seeds: list[int] | None = None, workers: int | None = None, log=print, force: bool = False) -> Path:
-    """Evaluate FailGuard and each of its ablations; upsert results/<profile>/ablation.csv."""
+                 seeds: list[int] | None = None, workers: int | None = None, log=print, force: bool = False,
+                 policy_seed: int = 0) -> Path:
+    """Evaluate FailGuard and each of its ablations on the rollouts of the cell's policy
+    `policy_seed`; upsert results/<profile>/ablation.csv."""
     from fgbench.protocols.detection import evaluate_grid
     from fgbench.provenance import provenance
     from fgbench.results import results_dir, upsert_rows
@@ -46,7 +48,7 @@ def run_ablation(task: str, modality: str, profile: Profile, ablations: list[str
     for name in names:
         if name not in ablation_names():
             raise UnknownNameError("ablation", name, ablation_names())
-    sets = collect_sets(task, modality, profile, workers=workers)
+    sets = collect_sets(task, modality, profile, workers=workers, policy_seed=policy_seed)
     seeds = list(range(profile.detector_seeds)) if seeds is None else seeds
     base = profile.detector_config.get(ABLATED, {})
     out = results_dir() / profile.name / "ablation.csv"
@@ -75,12 +77,12 @@ class Ablation(Protocol):
 
     def run(self, job: Job, profile: Profile, workers: int | None = None, log=print, force: bool = False) -> Path:
         return run_ablation(job.task, job.modality, profile, seeds=list(job.seeds), workers=workers, log=log,
-                            force=force, **job.options)
+                            force=force, policy_seed=job.policy_seed, **job.options)
 
     def summary(self, path: Path, job: Job):
-        import pandas as pd
+        from fgbench.results import read_table
 
-        df = pd.read_csv(path)
+        df = read_table(path)
         df = df[(df.task == job.task) & (df.modality == job.modality) & (df.pool == "pooled")
                 & df.metric.isin(["auroc", "auprc"])]
         means = df.groupby(["ablation", "metric"])["value"].agg(["mean", "std"]).unstack("metric")
@@ -108,7 +110,7 @@ def _ablation_section(df, ref: dict) -> list[str]:
         rows = []
         for k in cell.keys():
             p = paper.get(k)
-            rows.append([k, fmt(*cell.stat(k, "pooled", "auroc")[:2]), fmt(*cell.stat(k, "pooled", "auprc")[:2]),
+            rows.append([k, cell.text(k, "pooled", "auroc"), cell.text(k, "pooled", "auprc"),
                          f"{p['auroc']:.3f} / {p['auprc']:.3f}" if p else ""])
         out += table(["ablation", "AUROC", "AUPRC", "paper AUROC / AUPRC"], rows) + [""]
         for k, why in cell.not_run().items():

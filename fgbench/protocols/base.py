@@ -26,7 +26,9 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Job:
-    """One protocol run on one cell: which detectors, which detector seeds, and the protocol's own options."""
+    """One protocol run on one cell's policy: which detectors, which detector seeds, and the
+    protocol's own options. `policy_seed` picks one of the profile's `policy_seeds` policies of the
+    cell (fgbench.protocols.common.policy_for); the grid plans every job once per policy."""
 
     protocol: str
     task: str
@@ -34,10 +36,16 @@ class Job:
     detectors: tuple[str, ...]
     seeds: tuple[int, ...]
     options: dict[str, Any] = field(default_factory=dict, hash=False)
+    policy_seed: int = 0
 
     @property
     def cell(self) -> str:
         return f"{self.task}/{self.modality}"
+
+    @property
+    def title(self) -> str:
+        """"task / modality", naming the policy where it is not the cell's first."""
+        return f"{self.task} / {self.modality}" + (f" (policy seed {self.policy_seed})" if self.policy_seed else "")
 
 
 class Protocol(abc.ABC):
@@ -63,7 +71,7 @@ class Protocol(abc.ABC):
         """(detector, seed, message) of each `error` row this job left in its table."""
         from fgbench.protocols.common import errors
 
-        return errors(path, job.task, job.modality, list(job.detectors), list(job.seeds))
+        return errors(path, job.task, job.modality, list(job.detectors), list(job.seeds), job.policy_seed)
 
     def summary(self, path: Path, job: Job) -> Any:
         """What the CLI prints after the job (text or a rich renderable); None: one line with the path."""

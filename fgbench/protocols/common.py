@@ -52,6 +52,7 @@ class RolloutSets:
     files: dict[str, str]  # split/condition -> file hash
     policy_path: str = ""  # the policy checkpoint the rollouts came from
     skipped: dict[str, str] = field(default_factory=dict)  # test condition -> why it has no rollouts
+    policy_seed: int = 0  # which of the profile's policies of the cell (policy_for)
 
     @property
     def conditions(self) -> list[str]:
@@ -75,12 +76,18 @@ def records_frames(profile: Profile, modality: str) -> bool:
     return profile.record_frames or modality == "image"
 
 
-def policy_for(task: str, modality: str, profile: Profile, workers: int | None = None) -> Path:
-    """The profile's policy checkpoint of (task, modality), trained (from demos) if not cached."""
+def policy_for(task: str, modality: str, profile: Profile, workers: int | None = None, policy_seed: int = 0) -> Path:
+    """The profile's policy checkpoint of (task, modality) with training seed `policy_seed` (of
+    range(profile.policy_seeds); added to a policy_config seed), trained (from demos) if not cached.
+    Every policy of a cell trains on the same demos."""
     from fgbench.pipeline import ensure_policy
 
-    return ensure_policy(task, modality, n_demos=profile.demos, workers=workers,
-                         **profile.policy_config.get(modality, {}))
+    if not 0 <= policy_seed < profile.policy_seeds:
+        raise FgbenchError(f"policy seed {policy_seed} is not one of the profile {profile.name!r}'s "
+                           f"{profile.policy_seeds} (policy_seeds = {profile.policy_seeds})")
+    overrides = dict(profile.policy_config.get(modality, {}))
+    overrides["seed"] = int(overrides.get("seed", 0)) + policy_seed
+    return ensure_policy(task, modality, n_demos=profile.demos, workers=workers, **overrides)
 
 
 def collect_condition(policy: str | Path, config, workers: int | None = None) -> tuple[list[Rollout], str]:
@@ -92,11 +99,12 @@ def collect_condition(policy: str | Path, config, workers: int | None = None) ->
 
 
 def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
-                 include_test: bool = True) -> RolloutSets:
+                 include_test: bool = True, policy_seed: int = 0) -> RolloutSets:
     """The train, calib and (unless include_test=False: the restart and timing protocols need only
-    a fitted, calibrated detector) test sets of (task, modality), collected or found in the cache."""
+    a fitted, calibrated detector) test sets of (task, modality) for the cell's policy `policy_seed`,
+    collected or found in the cache. Every policy meets the same seeded episodes."""
     spec = get_task(task)
-    policy = policy_for(task, modality, profile, workers)
+    policy = policy_for(task, modality, profile, workers, policy_seed)
     frames = records_frames(profile, modality)
     files, loaded = {}, {}
     plan = [("train", IN_DOMAIN, None), ("calib", IN_DOMAIN, None)]
@@ -119,7 +127,8 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
         loaded[key], files[key] = collect_condition(policy, config, workers)
     test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
     files["policy"] = cache.file_hash(policy)
-    return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped)
+    return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped,
+                       policy_seed=policy_seed)
 
 
 # -- fitting, calibrating, and the fitted-detector store ----------------------------------------
@@ -308,15 +317,18 @@ def not_run_reason(detector: str, profile: Profile, sets: RolloutSets | None = N
 
 # -- reading results ----------------------------------------------------------------------------
 def errors(path: Path, task: str, modality: str, detectors: list[str],
-           seeds: list[int] | None = None) -> list[tuple[str, int, str]]:
-    """(detector, seed, message) of each evaluation of `detectors` (and `seeds`, None: any) in the
-    cell whose row in the table at `path` (any protocol's results) is an `error`, once each; in the
-    ablation table the detector is named with its ablation, `failguard (no_bce)`."""
-    import pandas as pd
+           seeds: list[int] | None = None, policy_seed: int | None = None) -> list[tuple[str, int, str]]:
+    """(detector, seed, message) of each evaluation of `detectors` (and `seeds`, `policy_seed`;
+    None: any) in the cell whose row in the table at `path` (any protocol's results) is an
+    `error`, once each; in the ablation table the detector is named with its ablation,
+    `failguard (no_bce)`."""
+    from fgbench.results import read_table
 
-    df = pd.read_csv(path)
+    df = read_table(path)
     df = df[(df.task == task) & (df.modality == modality) & df.detector.isin(detectors) & (df.metric == ERROR_METRIC)]
     if seeds is not None:
         df = df[df.seed.isin(seeds)]
+    if policy_seed is not None:
+        df = df[df.policy_seed == policy_seed]
     named = df.detector + (" (" + df.ablation.astype(str) + ")" if "ablation" in df.columns else "")
     return list(dict.fromkeys((name, int(r.seed), str(r.reason)) for name, r in zip(named, df.itertuples())))

@@ -27,12 +27,12 @@ from fgbench.protocols import common
 from fgbench.protocols.base import Job, Protocol, register_protocol
 from fgbench.protocols.common import (ERROR_METRIC, RolloutSets, calibrated_detector, check_streaming,
                                       checked_scores, collect_sets, fit_version, not_run_reason, scores_path)
-from fgbench.tables import Cell, fmt, is_sanity, table
+from fgbench.tables import Cell, fmt, is_sanity, mean_std, policy_count, table
 
 MIN_CLASS_COUNT = 20
 PREFIX_QUANTILES = (0.25, 0.5, 0.75)
 LATENCY_STEPS = 100
-RESULT_KEY = ["task", "modality", "detector", "seed", "pool", "metric"]
+RESULT_KEY = ["task", "modality", "policy_seed", "detector", "seed", "pool", "metric"]
 
 
 def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
@@ -71,8 +71,8 @@ def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int],
 
 def _base_row(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> dict:
     config = profile.detector_config.get(detector, {})
-    return {"task": task, "modality": modality, "profile": profile.name, "detector": detector,
-            "detector_kind": get_detector(detector).traits(**config).kind, "seed": seed,
+    return {"task": task, "modality": modality, "policy_seed": sets.policy_seed, "profile": profile.name,
+            "detector": detector, "detector_kind": get_detector(detector).traits(**config).kind, "seed": seed,
             "detector_config": json.dumps(config, sort_keys=True), "rollout_files": json.dumps(sets.files)}
 
 
@@ -178,10 +178,10 @@ def _evaluate_job(job: tuple) -> list[dict] | None:
     """One (detector, seed) in a worker process: load the (cached) rollout sets, fit, score, and
     leave the rows at their cache path. A detector that raises gets its `error` row back instead
     (not cached: a rerun tries it again), so one broken detector stops none of the others."""
-    task, modality, detector, seed, profile, files, force = job
+    task, modality, policy_seed, detector, seed, profile, files, force = job
     if _WORKER_SETS.get("files") != files:  # one cell's rollouts at a time
         _WORKER_SETS.clear()
-        sets = collect_sets(task, modality, profile, workers=1)  # every file is cached by now
+        sets = collect_sets(task, modality, profile, workers=1, policy_seed=policy_seed)  # every file is cached by now
         if sets.files != files:
             raise FgbenchError(f"{task}/{modality}: a worker found other rollout files than the driver; "
                                "is FGBENCH_CACHE the same for both?")
@@ -201,7 +201,7 @@ def evaluate_grid(task: str, modality: str, sets: RolloutSets, jobs: list[tuple[
     parallel worker processes, one thread each like the rollouts: a fit is small-batch work that
     one thread does nearly as fast as two, so two fits at once take about half the time of two in
     turn. Returns each job's rows, in order: a job whose detector raised has its `error` row."""
-    todo = [(task, modality, d, s, p, sets.files, force) for d, s, p in jobs
+    todo = [(task, modality, sets.policy_seed, d, s, p, sets.files, force) for d, s, p in jobs
             if force or cache.check(evaluation_path(d, s, sets, p, task, modality)) is not None]
     failed: dict[tuple, list[dict]] = {}
     if todo:
@@ -213,15 +213,16 @@ def evaluate_grid(task: str, modality: str, sets: RolloutSets, jobs: list[tuple[
             _WORKER_SETS.clear()
         for job, rows in zip(todo, outcomes):
             if rows is not None:
-                failed[(job[2], job[3], id(job[4]))] = rows
-                log(f"error: {task}/{modality} {job[2]} seed {job[3]}: {rows[0]['reason']}")
+                failed[(job[3], job[4], id(job[5]))] = rows
+                log(f"error: {task}/{modality} {job[3]} seed {job[4]}: {rows[0]['reason']}")
     return [failed.get((d, s, id(p))) or json.loads(evaluation_path(d, s, sets, p, task, modality).read_text())
             for d, s, p in jobs]
 
 
 def run_detection(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
-                  workers: int | None = None, log=print, force: bool = False) -> Path:
-    """Collect (or reuse) the rollout sets, evaluate every detector x seed, upsert the CSV."""
+                  workers: int | None = None, log=print, force: bool = False, policy_seed: int = 0) -> Path:
+    """Collect (or reuse) the rollout sets of the cell's policy `policy_seed`, evaluate every
+    detector x seed, upsert the CSV."""
     from fgbench.provenance import provenance
     from fgbench.results import results_dir, upsert_rows
     from fgbench.taskspec import get_task
@@ -230,7 +231,7 @@ def run_detection(task: str, modality: str, detectors: list[str], profile: Profi
     spec.modality(modality)
     for d in detectors:
         get_detector(d)  # fail fast on an unknown name, before any rollout
-    sets = collect_sets(task, modality, profile, workers=workers)
+    sets = collect_sets(task, modality, profile, workers=workers, policy_seed=policy_seed)
     seeds = list(range(profile.detector_seeds)) if seeds is None else seeds
     jobs = [(d, s, profile) for d in detectors for s in seeds]
     out = results_dir() / profile.name / "detection.csv"
@@ -240,21 +241,26 @@ def run_detection(task: str, modality: str, detectors: list[str], profile: Profi
     return out
 
 
-def summary(path: Path, task: str, modality: str, detectors: list[str], pool: str = "pooled") -> list[dict]:
-    """One row per detector for the CLI's closing table: AUROC and AUPRC mean and std over seeds
-    (`pool`), how many seeds, and for a detector without scores why (`not run: ...`, `error: ...`)."""
-    import pandas as pd
+def summary(path: Path, task: str, modality: str, detectors: list[str], pool: str = "pooled",
+            policy_seed: int | None = None) -> list[dict]:
+    """One row per detector for the CLI's closing table: AUROC and AUPRC mean and std
+    (fgbench.tables.mean_std: over seeds, or over policies where the cell has several) in `pool`,
+    how many evaluations, and for a detector without scores why (`not run: ...`, `error: ...`);
+    `policy_seed`: that policy's rows only (None: all the cell's policies)."""
+    from fgbench.results import read_table
 
-    df = pd.read_csv(path)
+    df = read_table(path)
     df = df[(df.task == task) & (df.modality == modality) & df.detector.isin(detectors)]
+    if policy_seed is not None:
+        df = df[df.policy_seed == policy_seed]
     out = []
     for d in detectors:
         mine = df[df.detector == d]
         row = {"detector": d, "seeds": 0, "status": ""}
         for metric in ("auroc", "auprc"):
-            values = mine[(mine.pool == pool) & (mine.metric == metric)].value
-            row[metric] = (float(values.mean()), float(values.std()) if len(values) > 1 else float("nan"))
-            row["seeds"] = max(row["seeds"], len(values))
+            mean, std, n = mean_std(mine[(mine.pool == pool) & (mine.metric == metric)])
+            row[metric] = (mean, std)
+            row["seeds"] = max(row["seeds"], n)
         for metric in (ERROR_METRIC, "not_run"):
             why = mine[mine.metric == metric].reason
             if len(why):
@@ -297,11 +303,11 @@ class Detection(Protocol):
 
     def run(self, job: Job, profile: Profile, workers: int | None = None, log=print, force: bool = False) -> Path:
         return run_detection(job.task, job.modality, list(job.detectors), profile, seeds=list(job.seeds),
-                             workers=workers, log=log, force=force)
+                             workers=workers, log=log, force=force, policy_seed=job.policy_seed)
 
     def summary(self, path: Path, job: Job):
-        return summary_table(summary(path, job.task, job.modality, list(job.detectors)),
-                             f"{job.task} / {job.modality}: pooled test set  -> {path}")
+        return summary_table(summary(path, job.task, job.modality, list(job.detectors), policy_seed=job.policy_seed),
+                             f"{job.title}: pooled test set  -> {path}")
 
     def section(self, df, ref: dict, profile: str) -> list[str]:
         return _detection_section(df, ref)
@@ -327,16 +333,18 @@ def _overview(df, cells: list, ref: dict) -> list[str]:
         row = [d + (" *(sanity)*" if is_sanity(d, df) else "")]
         for t, m in cells:
             cell = Cell(df[(df.task == t) & (df.modality == m)])
-            mean, std, _ = cell.stat(d, "pooled", "auroc")
             paper = ref.get("detection", {}).get(m, {}).get(t, {}).get(d, {}).get("auroc")
-            text = fmt(mean, std)
+            text = cell.text(d, "pooled", "auroc")
             if text != "–" and cell.best(cell.keys(), "pooled", "auroc") == d and not cell.insufficient("pooled"):
                 text = f"**{text}**"
             if paper is not None:
                 text += f" (paper {paper:.3f})"
             row.append(text)
         rows.append(row)
-    return ["### Overview: pooled test-set AUROC (mean ± std over detector seeds; paper's value in brackets)", "",
+    spread = ("mean ± std over detector seeds" if policy_count(df) == 1 else
+              "mean ± std over policies, each policy's mean over detector seeds, and in brackets the std over "
+              "detector seeds within a policy, where a cell has several policies")
+    return [f"### Overview: pooled test-set AUROC ({spread}; paper's value in brackets)", "",
             *table(header, rows), ""]
 
 
@@ -348,7 +356,8 @@ def _detection_cell(task: str, modality: str, cell: Cell, paper: dict) -> list[s
         n_fail, n_success, insufficient = counts
         prev = n_fail / (n_fail + n_success)
         flag = " — **insufficient: not ranked**" if insufficient else ""
-        out += [f"Pooled test set: {n_fail} failures, {n_success} successes; prevalence {prev:.3f} "
+        sets = "set" if cell.policies == 1 else f"sets of {cell.policies} policies (each its own rollouts)"
+        out += [f"Pooled test {sets}: {n_fail} failures, {n_success} successes; prevalence {prev:.3f} "
                 f"(= the AUPRC of a detector that knows nothing; chance AUROC 0.5){flag}.", ""]
     warmup = cell.stat(keys[0], "all", "warmup_steps")[0] if keys else math.nan
     if not math.isnan(warmup):
@@ -364,7 +373,7 @@ def _detection_cell(task: str, modality: str, cell: Cell, paper: dict) -> list[s
     for k in keys:
         row = [k + (" *(sanity)*" if cell.is_sanity(k) else "")]
         for m in ("auroc", "auprc"):
-            text = fmt(*cell.stat(k, "pooled", m)[:2])
+            text = cell.text(k, "pooled", m)
             row.append(f"**{text}**" if best[m] == k and text != "–" else text)
         for m in ("tpr_at_fpr_5", "fpr", "tpr", "balanced_accuracy", "detection_fraction", "prefix_auroc_q50",
                   "auroc_after_warmup", "max_in_warmup_fraction", "ood_success_false_alarm_rate"):

@@ -47,7 +47,7 @@ from fgbench.protocols.base import Job, Protocol, register_protocol
 from fgbench.protocols.common import (ERROR_METRIC, calibrated_detector, collect_sets, load_detector_payload,
                                       not_run_reason)
 from fgbench.sim import sim_key
-from fgbench.tables import metric_table, table
+from fgbench.tables import and_over_policies, metric_table, table
 from fgbench.taskspec import DisturbanceSpec, get_task
 
 SETTINGS = ("paper", "strict")
@@ -56,7 +56,7 @@ MAX_RESTARTS = 2  # the paper's: three attempts in all
 EPISODE_SEED_BASE = 40_000  # episode i has seed base + i: disjoint from the detection protocol's splits
 RESTART_SEED_STRIDE = 1_000_000  # attempt k > 0 of episode seed s resets the env with seed s + k * stride
 DRAW_STREAM = 7  # rng stream of the disturbance draws, apart from the env's and the action noise's
-RESULT_KEY = ["task", "modality", "detector", "seed", "setting", "pool", "metric"]
+RESULT_KEY = ["task", "modality", "policy_seed", "detector", "seed", "setting", "pool", "metric"]
 POOLS = ("all", "disturbed", "undisturbed")  # by the first attempt's draw
 # what a monitor that cannot fire (tau not finite) leaves at its no-monitor value; such rows say why
 MONITOR_METRICS = ("success_rate_with_monitor", "improvement", "mean_attempts", "stop_rate", "stops_per_episode",
@@ -381,9 +381,11 @@ def restart_rows(episodes: list[dict], base: dict, tau: M.Value, wall_seconds: f
 
 def run_restart(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
                 settings: Sequence[str] = ("paper",), episodes: int | None = None, p: float = P_DISTURB,
-                max_restarts: int = MAX_RESTARTS, workers: int | None = None, log=print, force: bool = False) -> Path:
-    """Restart experiment for each detector x seed x setting; upserts results/<profile>/restart.csv,
-    caches per-episode detail, and draws one restarted episode per detector."""
+                max_restarts: int = MAX_RESTARTS, workers: int | None = None, log=print, force: bool = False,
+                policy_seed: int = 0) -> Path:
+    """Restart experiment for each detector x seed x setting with the cell's policy `policy_seed`;
+    upserts results/<profile>/restart.csv, caches per-episode detail, and draws one restarted
+    episode per detector (of the first policy)."""
     from fgbench.detector import get_detector
     from fgbench.parallel import run_parallel
     from fgbench.provenance import provenance
@@ -402,7 +404,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
     n_episodes = 2 * profile.test_rollouts if episodes is None else int(episodes)
     horizon = profile.horizon.get(task) or spec.horizon
     seeds = list(range(profile.detector_seeds)) if seeds is None else list(seeds)
-    sets = collect_sets(task, modality, profile, workers=workers, include_test=False)
+    sets = collect_sets(task, modality, profile, workers=workers, include_test=False, policy_seed=policy_seed)
     out = results_dir() / profile.name / "restart.csv"
     prov = provenance()
     episode_seeds = [EPISODE_SEED_BASE + i for i in range(n_episodes)]
@@ -414,8 +416,8 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
         with_image = cls.traits(**config).consumes == "images"
         figure_record, headline = None, "paper" if "paper" in settings else settings[0]
         for seed in seeds:
-            base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector,
-                    "seed": seed, "setting": "", "p_disturb": p, "max_restarts": max_restarts, "horizon": horizon,
+            base = {"task": task, "modality": modality, "policy_seed": policy_seed, "profile": profile.name,
+                    "detector": detector, "seed": seed, "setting": "", "p_disturb": p, "max_restarts": max_restarts, "horizon": horizon,
                     "alpha": profile.alpha,
                     "episode_seeds": f"{episode_seeds[0]}-{episode_seeds[-1]}" if episode_seeds else "",
                     "detector_config": json.dumps(config, sort_keys=True),
@@ -464,7 +466,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
                 rows += restart_rows(record["episodes"], {**base, "setting": s, "detail": str(keys[s])}, tau,
                                      record["wall_seconds"], record.get("settings_run_together", ()))
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
-            if figure_record is None:  # Figure 2: the first seed, headline setting
+            if figure_record is None and policy_seed == 0:  # Figure 2: the first policy and seed, headline setting
                 figure_record = json.loads(keys[headline].read_text())
         figure = results_dir() / profile.name / "figures" / f"restart_{task}_{modality}_{detector}.png"
         if figure_record is not None and plot_figure(figure_record, figure) is not None:
@@ -484,14 +486,16 @@ def plot_figure(record: dict, path: Path) -> Path | None:
     return plot_restart_episode(episode, float(record["tau"]), path, title)
 
 
-def summary(path: Path, task: str, modality: str):
-    """Headline table for the CLI: per detector and setting, mean over seeds of the 'all' pool."""
-    import pandas as pd
+def summary(path: Path, task: str, modality: str, policy_seed: int = 0):
+    """Headline table for the CLI: per detector and setting, mean over seeds of the 'all' pool (of
+    the cell's policy `policy_seed`)."""
+    from fgbench.results import read_table
 
-    df = pd.read_csv(path)
+    df = read_table(path)
     metrics = ["success_rate_no_monitor", "success_rate_with_monitor", "improvement", "mean_attempts", "stop_rate",
                "false_stops", "wall_seconds"]
-    df = df[(df.task == task) & (df.modality == modality) & (df["pool"] == "all") & df.metric.isin(metrics)]
+    df = df[(df.task == task) & (df.modality == modality) & (df.policy_seed == policy_seed) & (df["pool"] == "all")
+            & df.metric.isin(metrics)]
     table = df.groupby(["detector", "setting", "metric"])["value"].mean().unstack("metric")
     return table[[m for m in metrics if m in table.columns]]
 
@@ -511,11 +515,11 @@ class Restart(Protocol):
 
     def run(self, job: Job, profile: Profile, workers: int | None = None, log=print, force: bool = False) -> Path:
         return run_restart(job.task, job.modality, list(job.detectors), profile, seeds=list(job.seeds),
-                           workers=workers, log=log, force=force, **job.options)
+                           workers=workers, log=log, force=force, policy_seed=job.policy_seed, **job.options)
 
     def summary(self, path: Path, job: Job):
-        return (f"{job.task} / {job.modality} restart (mean over seeds)  -> {path}\n"
-                + summary(path, job.task, job.modality).round(3).to_string())
+        return (f"{job.title} restart (mean over seeds)  -> {path}\n"
+                + summary(path, job.task, job.modality, job.policy_seed).round(3).to_string())
 
     def section(self, df, ref: dict, profile: str) -> list[str]:
         return _restart_section(df, ref, profile)
@@ -531,7 +535,8 @@ def _restart_section(df, ref: dict, profile: str) -> list[str]:
            "An alarm (score > τ) stops the attempt, the scene is reset and the policy starts again, at most twice. "
            "A false stop is a stopped attempt whose unstopped replay (same seed) succeeds. `paper`: a disturbance "
            "does not recur after a reset (the headline); `strict`: every attempt draws its own. Mean over detector "
-           f"seeds; every row in `results/{profile}/restart.csv`, figures in `results/{profile}/figures/`.", ""]
+           f"seeds{and_over_policies(df)}; every row in `results/{profile}/restart.csv`, figures in "
+           f"`results/{profile}/figures/`.", ""]
     out += metric_table(df[df.pool == "all"], ["task", "modality", "detector", "setting"], RESTART_METRICS)
     paper = ref.get("restart", {})
     rows = [[t, m, f"{v['original']:.3f}", f"{v['with_restart']:.3f}"] for m, tasks in paper.items()

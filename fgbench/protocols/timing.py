@@ -37,10 +37,10 @@ from fgbench.profile import Profile
 from fgbench.protocols.base import Job, Protocol, register_protocol
 from fgbench.protocols.common import (ERROR_METRIC, calibrated_detector, checked_scores, collect_condition,
                                       collect_sets, collection_config, not_run_reason)
-from fgbench.tables import metric_table
+from fgbench.tables import and_over_policies, metric_table
 from fgbench.taskspec import get_task
 
-RESULT_KEY = ["task", "modality", "detector", "seed", "case", "pool", "metric"]
+RESULT_KEY = ["task", "modality", "policy_seed", "detector", "seed", "case", "pool", "metric"]
 RECOVER_WITHIN = 20  # steps after a slip ends within which the score should settle below tau
 SHIFT, SLIP = "displace_object", "action_noise"
 
@@ -229,9 +229,10 @@ def _robust_ylim(ax, values: np.ndarray, log_scale: bool) -> None:
 # -- the protocol ---------------------------------------------------------------------------------
 def run_timing(task: str, modality: str, detectors: list[str], profile: Profile, seeds: list[int] | None = None,
                shift: str = SHIFT, slip: str | None = SLIP, n: int | None = None, within: int = RECOVER_WITHIN,
-               workers: int | None = None, log=print) -> Path:
-    """Score shifted and slipped rollouts with every detector x seed; upsert results/<profile>/timing.csv
-    and draw results/<profile>/figures/timing_<task>_<modality>.png (first seed)."""
+               workers: int | None = None, log=print, policy_seed: int = 0) -> Path:
+    """Score shifted and slipped rollouts of the cell's policy `policy_seed` with every detector x
+    seed; upsert results/<profile>/timing.csv and draw
+    results/<profile>/figures/timing_<task>_<modality>.png (first policy, first seed)."""
     from fgbench.detector import get_detector
     from fgbench.provenance import provenance
     from fgbench.results import results_dir, upsert_rows
@@ -247,7 +248,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
     for det in detectors:
         get_detector(det)
     seeds = list(range(profile.detector_seeds)) if seeds is None else list(seeds)
-    sets = collect_sets(task, modality, profile, workers=workers, include_test=False)
+    sets = collect_sets(task, modality, profile, workers=workers, include_test=False, policy_seed=policy_seed)
     rollouts, files = {}, {}
     for case, d in cases.items():  # the detection protocol's test rollouts of these conditions
         config = collection_config(task, modality, profile, "test", IN_DOMAIN, d.name, n=n)
@@ -258,8 +259,8 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
     for detector in detectors:
         config = profile.detector_config.get(detector, {})
         for seed in seeds:
-            base = {"task": task, "modality": modality, "profile": profile.name, "detector": detector, "seed": seed,
-                    "alpha": profile.alpha, "recover_within": within,
+            base = {"task": task, "modality": modality, "policy_seed": policy_seed, "profile": profile.name,
+                    "detector": detector, "seed": seed, "alpha": profile.alpha, "recover_within": within,
                     "detector_config": json.dumps(config, sort_keys=True),
                     "rollout_files": json.dumps({**{k: v for k, v in sets.files.items()
                                                    if k in ("train", "calib", "policy")}, **files}, sort_keys=True)}
@@ -281,7 +282,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
             if seed == seeds[0] and seed_panels:
                 panels[detector] = seed_panels
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
-    if panels:
+    if panels and policy_seed == 0:
         figure = results_dir() / profile.name / "figures" / f"timing_{task}_{modality}.png"
         plot_timing(panels, figure, title=f"{task}/{modality}: score around an injected OoD shift and a transient "
                                           f"slip (median with inter-quartile band, mean dotted; seed {seeds[0]})")
@@ -311,13 +312,14 @@ def _timing_rows(detector: str, seed: int, sets, profile: Profile, task: str, mo
     return rows, panels
 
 
-def summary(path: Path, task: str, modality: str):
-    """Headline table for the CLI: per detector and case, mean over seeds of the 'all' pool."""
-    import pandas as pd
+def summary(path: Path, task: str, modality: str, policy_seed: int = 0):
+    """Headline table for the CLI: per detector and case, mean over seeds (of the cell's policy
+    `policy_seed`)."""
+    from fgbench.results import read_table
 
-    df = pd.read_csv(path)
+    df = read_table(path)
     metrics = ["detected_fraction", "median_delay_steps", "pre_onset_alarm_fraction", "returns_below_tau_within_n"]
-    df = df[(df.task == task) & (df.modality == modality) & df.metric.isin(metrics)]
+    df = df[(df.task == task) & (df.modality == modality) & (df.policy_seed == policy_seed) & df.metric.isin(metrics)]
     df = df[((df.case == "shift") & (df["pool"] == "failed")) | ((df.case == "slip") & (df["pool"] == "recovered"))]
     table = df.groupby(["detector", "case", "pool", "metric"])["value"].mean().unstack("metric")
     return table[[m for m in metrics if m in table.columns]]
@@ -336,11 +338,11 @@ class Timing(Protocol):
 
     def run(self, job: Job, profile: Profile, workers: int | None = None, log=print, force: bool = False) -> Path:
         return run_timing(job.task, job.modality, list(job.detectors), profile, seeds=list(job.seeds),
-                          workers=workers, log=log, **job.options)
+                          workers=workers, log=log, policy_seed=job.policy_seed, **job.options)
 
     def summary(self, path: Path, job: Job):
-        return (f"{job.task} / {job.modality} timing (shift: failed rollouts; slip: recovered ones)  -> {path}\n"
-                + summary(path, job.task, job.modality).round(3).to_string())
+        return (f"{job.title} timing (shift: failed rollouts; slip: recovered ones)  -> {path}\n"
+                + summary(path, job.task, job.modality, job.policy_seed).round(3).to_string())
 
     def section(self, df, ref: dict, profile: str) -> list[str]:
         return _timing_section(df, profile)
@@ -350,7 +352,8 @@ def _timing_section(df, profile: str) -> list[str]:
     out = ["## Timing (the paper's Figure 3)", "",
            "`shift`: an object displaced at a fixed step; delay = first alarm at or after it, over the rollouts "
            "that then fail. `slip`: brief action noise; the share of rollouts that still succeed whose score "
-           f"returns below τ. Mean over detector seeds; figures in `results/{profile}/figures/`.", ""]
+           f"returns below τ. Mean over detector seeds{and_over_policies(df)}; figures in "
+           f"`results/{profile}/figures/`.", ""]
     shift = df[(df.case == "shift") & (df.pool == "failed")]
     out += metric_table(shift, ["task", "modality", "detector"],
                          {"rollouts": "failed rollouts", "detected_fraction": "detected", "median_delay_steps":
