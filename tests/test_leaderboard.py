@@ -149,3 +149,34 @@ def test_redirected_results_never_overwrite_the_committed_leaderboard(monkeypatc
     assert default_output("smoke") == Path("results") / "smoke" / "leaderboard.md"
     monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path))
     assert default_output("default") == tmp_path / "default" / "leaderboard.md"
+
+
+def test_several_policies_report_the_spread_over_policies_and_seeds_within(tmp_path):
+    """Policy 0's seeds score 0.70 and 0.74, policy 1's 0.80 and 0.84: the score is the mean of the
+    policies' means (0.77) ± their std (0.0707), the seeds' spread within a policy (0.028) in
+    brackets, and the pools' counts add both policies' rollouts."""
+    rows = []
+    for policy_seed, (a, b) in enumerate([(0.70, 0.74), (0.80, 0.84)]):
+        rows += [{**r, "policy_seed": policy_seed} for r in _rows("knn", 0, a) + _rows("knn", 1, b)]
+    upsert_rows(tmp_path / "t" / "detection.csv", rows,
+                key=["task", "modality", "policy_seed", "detector", "seed", "pool", "metric"])
+    text = lb.build(tmp_path, "t")
+    assert "0.770 ± 0.071 (seeds ± 0.028)" in text
+    assert "Each cell has up to 2 policies" in text and "mean ± std over policies" in text
+    assert "Pooled test sets of 2 policies (each its own rollouts): 60 failures, 80 successes" in text
+
+
+def test_tables_written_before_policy_seeds_read_as_policy_zero(tmp_path):
+    """A table without the policy_seed column (every table before it existed) is one policy's; the
+    next upsert with the new key supersedes its rows instead of keeping both."""
+    from fgbench.results import read_table
+
+    _write(tmp_path, _rows("knn", 0, 0.6))
+    path = tmp_path / "t" / "detection.csv"
+    assert "policy_seed" not in path.read_text().splitlines()[0]
+    assert set(read_table(path).policy_seed) == {0}
+    upsert_rows(path, [{**r, "policy_seed": 0} for r in _rows("knn", 0, 0.9)],
+                key=["task", "modality", "policy_seed", "detector", "seed", "pool", "metric"])
+    table = read_table(path)
+    assert list(table[(table.pool == "pooled") & (table.metric == "auroc")].value) == [0.9]
+    assert "0.900" in lb.build(tmp_path, "t") and "policies" not in lb.build(tmp_path, "t").split("## Detection")[1][:300]
