@@ -300,23 +300,22 @@ class BCRNNPolicy(BCPolicy):
 
     @torch.no_grad()
     def episode_features(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        chunks, _ = _episode_windows({k: v for k, v in obs.items()}, self.config.seq_len)
         length = next(iter(obs.values())).shape[0]
-        h = self.encode_sequence(chunks)[0].reshape(-1, self.config.hidden_dim)[:length]
+        h = self.encode_sequence(_episode_windows(obs, self.config.seq_len))[0].reshape(-1, self.config.hidden_dim)
+        h = h[:length]
         return h, self.decode(h)
 
 
 POLICY_CLASSES = {"bc": BCPolicy, "bc_rnn": BCRNNPolicy}
 
 
-def _episode_windows(arrays: dict, length: int) -> tuple[dict, int]:
+def _episode_windows(arrays: dict, length: int) -> dict:
     """One episode's arrays (T, ...) cut into consecutive windows (ceil(T / length), length, ...),
-    the last padded by repeating the final step (robomimic pads its training windows this way);
-    also returns T."""
+    the last padded by repeating the final step (robomimic pads its training windows this way)."""
     t = next(iter(arrays.values())).shape[0]
     n = -(-t // length)
     idx = torch.clamp(torch.arange(n * length), max=t - 1)
-    return {k: torch.as_tensor(v)[idx].reshape(n, length, *v.shape[1:]) for k, v in arrays.items()}, t
+    return {k: torch.as_tensor(v)[idx].reshape(n, length, *v.shape[1:]) for k, v in arrays.items()}
 
 
 def load_policy(path: str | Path) -> BCPolicy:
@@ -457,7 +456,7 @@ def _validation_split(valid: list[Episode], keys: tuple[str, ...], config: Polic
     actions = [torch.as_tensor(ep.actions, dtype=torch.float32) for ep in valid]
     if config.policy_class == "bc":
         return {k: torch.as_tensor(_stack(valid, k)) for k in keys}, torch.cat(actions)
-    cut = [_episode_windows({**{k: ep.obs[k] for k in keys}, "_actions": a}, config.seq_len)[0]
+    cut = [_episode_windows({**{k: ep.obs[k] for k in keys}, "_actions": a}, config.seq_len)
            for ep, a in zip(valid, actions)]
     data = {k: torch.cat([c[k] for c in cut]) for k in keys}
     return data, torch.cat([c["_actions"] for c in cut])
