@@ -22,11 +22,12 @@ def results_dir() -> Path:
 COLUMN_DEFAULTS = {"policy_seed": 0, "policy_class": "bc"}
 
 
-def with_defaults(table: pd.DataFrame) -> pd.DataFrame:
-    """`table` with the COLUMN_DEFAULTS columns it lacks (or leaves blank) filled in."""
+def with_defaults(table: pd.DataFrame, columns=COLUMN_DEFAULTS) -> pd.DataFrame:
+    """`table` with the COLUMN_DEFAULTS columns among `columns` it lacks (or leaves blank) filled in."""
     table = table.copy()
     for column, value in COLUMN_DEFAULTS.items():
-        table[column] = table[column].fillna(value) if column in table else value
+        if column in columns:
+            table[column] = table[column].fillna(value) if column in table else value
     if "policy_seed" in table:
         table["policy_seed"] = table["policy_seed"].astype(int)
     return table
@@ -51,7 +52,8 @@ def upsert_rows(path: Path, rows: list[dict], key: list[str]) -> pd.DataFrame:
 def _upsert(path: Path, new: pd.DataFrame, key: list[str]) -> pd.DataFrame:
     match = key[:-2] if key[-2:] == ["pool", "metric"] else key
     if path.exists():
-        old = read_table(path)
+        # rows written before a column existed get its default, but only in tables whose rows have it
+        old = with_defaults(pd.read_csv(path), columns=set(new.columns))
         if set(match) <= set(old.columns):
             superseded = set(map(tuple, new[match].astype(str).values))
             old = old[[tuple(r) not in superseded for r in old[match].astype(str).values]]
