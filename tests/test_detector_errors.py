@@ -1,6 +1,8 @@
 """A method author's broken detector: clear errors where fgbench receives its outputs, and a run
 that goes on with the other detectors, writes an `error` row and exits non-zero."""
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -146,3 +148,14 @@ def test_streaming_agreement_allows_float32_summation_order_only():
     assert common.first_disagreement(np.array([-0.34558379650115967, 2.0, 0.502]), batch) == 2
     big = batch * 1e4  # the tolerance scales with the rollout's largest score
     assert common.first_disagreement(big + 0.5, big) is None and common.first_disagreement(big + 5, big) == 0
+
+
+@pytest.mark.parametrize("split", ["train", "calib"])
+def test_a_policy_without_successes_in_a_split_is_not_run_with_the_fix_named(registered, synthetic_sets, split):
+    failures = [replace(r, success=False) for r in getattr(synthetic_sets, split)]
+    sets = replace(synthetic_sets, **{split: failures}, policy_seed=1)
+    (row,) = evaluate("mahalanobis", 0, sets, registered, "lift", "low_dim")
+    assert row["metric"] == "not_run"
+    assert row["reason"].startswith(f"policy 1 succeeded in none of its {len(failures)} {split} rollouts")
+    assert f"{split}_rollouts" in row["reason"]
+    assert evaluate("mahalanobis", 0, synthetic_sets, registered, "lift", "low_dim")[0]["metric"] != "not_run"

@@ -305,10 +305,18 @@ def check_streaming(detector: str, det: Detector, rollout: Rollout, batch: np.nd
 
 def not_run_reason(detector: str, profile: Profile, sets: RolloutSets | None = None) -> str | None:
     """Why `detector` (with the profile's config) cannot be evaluated here, or None: it says it
-    cannot run on this machine (weights missing, say), or it reads frames these rollouts lack."""
+    cannot run on this machine (weights missing, say), it reads frames these rollouts lack, or the
+    policy succeeded in none of its training or calibration rollouts."""
     cls = get_detector(detector)
     config = profile.detector_config.get(detector, {})
     reason = cls.unavailable_reason(**config)
+    for split in ("train", "calib"):
+        pool = getattr(sets, split) if sets is not None else None
+        if reason is None and pool and not any(r.success for r in pool):
+            # not the detector's fault, and no rerun changes it: a stronger policy or more rollouts does
+            reason = (f"policy {sets.policy_seed} succeeded in none of its {len(pool)} {split} rollouts, and "
+                      f"detectors {'train' if split == 'train' else 'set their threshold'} on successes: "
+                      f"raise the profile's {split}_rollouts or train a stronger policy")
     if reason is None and sets is not None and cls.traits(**config).consumes == "images" and \
             any(r.frames is None for r in sets.train[:1] + sets.test[:1]):
         reason = "reads camera frames, but these rollouts have none: set record_frames = true in the profile"
