@@ -14,6 +14,18 @@ def _isolated_outputs(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("FGBENCH_RESULTS", str(root / "session-results"))
 
 
+@pytest.fixture(autouse=True)
+def _torch_threads_restored():
+    """A test that changes torch's thread count gives it back: a policy trained later in the session
+    would otherwise get other floats (the smoke run's second policy then succeeds in none of its
+    training rollouts)."""
+    import torch
+
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture
 def fresh_task_registry(monkeypatch):
     """A task registry reloaded from disk, so a test that adds task files leaves no trace."""
