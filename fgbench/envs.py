@@ -18,7 +18,9 @@ from pathlib import Path
 import fgbench  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import numpy as np
 
+from fgbench import rendering
 from fgbench.errors import FgbenchError, SpecError
+from fgbench.rendering import bind_render_context, set_offscreen_samples, use_fast_rendering
 from fgbench.sim import SIM_PATHS, default_sim
 from fgbench.taskspec import MaterialChange, PlacementChange, TaskSpec, VariantSpec, get_task
 
@@ -124,6 +126,8 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
             apply_material(self.model, change)
         for change in variant.placements:
             apply_placement(self.placement_initializer, change)
+        if fast_render and self.has_offscreen_renderer:
+            set_offscreen_samples(self.model)
 
     def _reset_internal(self):
         # Samplers keep the rng they were built with; point them all at the env's current one so a
@@ -133,12 +137,7 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
         base._reset_internal(self)  # robosuite creates the offscreen render context here, not earlier
         ctx = getattr(self.sim, "_render_context_offscreen", None)
         if fast_render and ctx is not None:
-            # Shadows and reflections double the cost of a software-rendered frame; demonstrations and
-            # rollouts are rendered with the same settings, so the policy never sees the difference.
-            import mujoco
-
-            ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            use_fast_rendering(ctx)
 
     def _initialize_sim(self, xml_string=None):
         # A hard reset replaces the sim here. robosuite frees the old one only with its on-screen
@@ -157,21 +156,6 @@ def variant_env_class(env_name: str, variant: VariantSpec, fast_render: bool):
                                    "_reset_internal": _reset_internal})
     _VARIANT_CLASSES[key] = cls
     return cls
-
-
-# Bumped when rendered frames change, so cached artifacts that hold frames are made anew.
-# 2: render contexts freed and bound explicitly (variant_env_class, bind_render_context); frames
-# made before could be uninitialised memory.
-RENDER_REVISION = 2
-
-
-def bind_render_context(sim) -> None:
-    """Make `sim`'s offscreen render context the thread's current GL context (no-op without one).
-    robosuite renders into whichever context is current and binds its own only when creating it,
-    so two rendering envs in one process (or one freed beside another) would mix them up."""
-    ctx = getattr(sim, "_render_context_offscreen", None)
-    if ctx is not None:
-        ctx.gl_ctx.make_current()
 
 
 @dataclass(frozen=True)
@@ -356,7 +340,7 @@ class TaskEnv:
 def render_key(config: EnvConfig) -> tuple:
     """What a cached artifact made in envs of `config` adds to its key for its frames: the render
     revision if they render, nothing otherwise (so low-dim demos keep their keys)."""
-    return ({"render_revision": RENDER_REVISION},) if _cameras(config)[0] else ()
+    return ({"render_revision": rendering.RENDER_REVISION},) if _cameras(config)[0] else ()
 
 
 def _cameras(config: EnvConfig) -> tuple[tuple[str, ...], int]:

@@ -358,7 +358,7 @@ def test_rendering_then_training_in_one_process_does_not_crash():
 
 def test_artifacts_that_hold_frames_are_keyed_by_the_render_revision(tmp_path, monkeypatch):
     """Frames made before a rendering fix are not reused after it; low-dim demos keep their keys."""
-    from fgbench import envs
+    from fgbench import rendering
     from fgbench.demos import DemoConfig, attempts_dir, demo_path
     from fgbench.rollout import CollectConfig, rollout_path
 
@@ -368,6 +368,6 @@ def test_artifacts_that_hold_frames_are_keyed_by_the_render_revision(tmp_path, m
                     rollout_path(policy, CollectConfig("lift", "low_dim", record_frames=True)),
                     demo_path(DemoConfig("lift")), rollout_path(policy, CollectConfig("lift", record_frames=False)))
     before = keys()
-    monkeypatch.setattr(envs, "RENDER_REVISION", envs.RENDER_REVISION + 1)
+    monkeypatch.setattr(rendering, "RENDER_REVISION", rendering.RENDER_REVISION + 1)
     after = keys()
     assert [a != b for a, b in zip(before, after)] == [True, True, True, False, False]
