@@ -325,11 +325,22 @@ def run(
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     workers: Optional[int] = typer.Option(None, help="Rollout worker processes (default: 2)."),
     force: bool = typer.Option(False, help="Re-evaluate detectors even if their results are cached."),
+    bundle: Optional[Path] = typer.Option(None, "--bundle", help="Score detectors on a rollout bundle (a file "
+                                          "or the folder `fgbench bundle export` wrote), without a simulator: "
+                                          "the bundle's cells and profile."),
+    retrain: bool = typer.Option(False, "--retrain", help="Train policies even where a bundled or shipped "
+                                 "checkpoint of the same config exists (FGBENCH_RETRAIN=1)."),
 ) -> None:
-    """Run the detection protocol: `fgbench run --task lift --detector failguard`, or the profile's grid with --all."""
+    """Run the detection protocol: `fgbench run --task lift --detector failguard`, or the profile's grid with
+    --all, or every cell of a bundle with --bundle DIR."""
     from fgbench.profile import PROFILES
     from fgbench.taskspec import MODALITIES
 
+    if retrain:
+        os.environ["FGBENCH_RETRAIN"] = "1"
+    if bundle is not None:
+        _run_bundle(bundle, task, modality, detector, seeds, workers, force, retrain)
+        return
     prof = _guard(PROFILES.get, profile)
     prof.apply_sim()
     if not all_ and not task:
@@ -355,6 +366,29 @@ def run(
     _exit_if_errors(failed)
     if all_:
         console.print(f"({time.perf_counter() - start:.0f} s in all)", highlight=False)
+
+
+def _run_bundle(source: Path, task, modality, detector, seeds, workers, force, retrain) -> None:
+    """Detection on every cell of a bundle (or those --task/--modality pick), under the bundle's
+    profile, with the simulator forbidden: what is not in the bundle is an error, not a rollout."""
+    from fgbench import bundle as B, grid
+
+    if retrain:
+        err_console.print("error: --retrain and --bundle exclude each other: a bundle's rollouts belong to its policies")
+        raise typer.Exit(2)
+    _guard(B.import_bundles, source, log=_log)
+    prof = _guard(B.bundle_profile, source)
+    prof.apply_sim()
+    cells = [(t, m) for t, m in _guard(B.cells_of, source) if (not task or t in task) and (not modality or m in modality)]
+    if not cells:
+        err_console.print(f"error: the bundle {source} has no cell of task {task} / modality {modality}")
+        raise typer.Exit(2)
+    os.environ[B.NO_SIM] = "1"
+    seed_list = None if seeds is None else list(range(seeds))
+    jobs = _guard(grid.plan, prof, cells, detector, seed_list)
+    with _run_log(prof.name):
+        failed = _guard(grid.run, jobs, prof, workers=workers, force=force, log=_log, done=_show)
+    _exit_if_errors(failed)
 
 
 def _show(job, path: Path) -> None:
@@ -568,6 +602,40 @@ def cache_gc(
     removed = cache.gc(older_than_days=older_than, stage=stage, dry_run=dry_run)
     verb = "would delete" if dry_run else "deleted"
     console.print(f"{verb} {len(removed)} artifact(s), {_size(sum(e['bytes'] for e in removed))}", highlight=False)
+
+
+bundle_app = typer.Typer(help="Rollout bundles: a cell's policies and rollouts in one verified file.",
+                         no_args_is_help=True)
+app.add_typer(bundle_app, name="bundle")
+
+
+@bundle_app.command("export")
+def bundle_export(
+    out: Path = typer.Argument(..., help="Folder to write one <task>-<modality>.fgbundle.h5 per cell into."),
+    profile: str = typer.Option("default", "--profile", "-p", help="The profile whose rollouts to bundle."),
+    cell: Optional[List[str]] = typer.Option(None, "--cell", help="task/modality (repeatable; default: every "
+                                             "cell of the profile)."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes for anything not yet cached (default: 2)."),
+) -> None:
+    """Bundle a profile's policies and detection rollouts (trained or collected first where missing)."""
+    from fgbench import bundle as B
+    from fgbench.profile import PROFILES, Profile
+    from fgbench.taskspec import MODALITIES
+
+    prof = _guard(PROFILES.get, profile)
+    prof.apply_sim()
+    cells = _guard(Profile.cells, tuple(cell)) if cell else [(t, m) for m in MODALITIES for t in prof.tasks(m)]
+    _guard(B.export_bundles, prof, cells, out, workers=workers, log=_log)
+
+
+@bundle_app.command("import")
+def bundle_import(
+    source: Path = typer.Argument(..., help="A bundle file, or the folder `fgbench bundle export` wrote."),
+) -> None:
+    """Verify a bundle (every hash; nothing is written unless all pass) and place it in the cache."""
+    from fgbench import bundle as B
+
+    _guard(B.import_bundles, source, log=_log)
 
 
 @app.command("leaderboard")

@@ -115,6 +115,21 @@ def _policies_used(df: pd.DataFrame) -> dict[tuple[str, str, int], set[str]]:
     return out
 
 
+def _bundles(frames: dict[str, pd.DataFrame]) -> list[str]:
+    """The rollout bundles (fgbench.bundle: the sha256 of each manifest) the tables were computed from."""
+    cells: dict[tuple[str, str], set[str]] = {}
+    for df in frames.values():
+        if {"task", "modality", "bundle"} <= set(df.columns):
+            for (task, modality), values in df.groupby(["task", "modality"])["bundle"]:
+                cells.setdefault((task, modality), set()).update(v for v in values.dropna().astype(str) if v)
+    if not any(cells.values()):
+        return []
+    return ["Rollouts and policies from bundles (`fgbench bundle import`; the sha256 of each bundle's manifest, "
+            "which hashes every file in it):", "",
+            *(f"- {task}/{modality}: " + (", ".join(f"`{b}`" for b in sorted(s)) or "this machine's own rollouts")
+              for (task, modality), s in sorted(cells.items())), ""]
+
+
 def _demos_sources(frames: dict[str, pd.DataFrame]) -> list[str]:
     """Which demonstrations each cell's policies learnt from, as the tables' rows record it."""
     sources: dict[tuple[str, str], set[str]] = {}
@@ -208,6 +223,7 @@ def build(results: Path, profile: str) -> str:
                   "over detector seeds, ± the std over policies; in brackets, the std over detector seeds within a "
                   "policy. Failure and success counts add up every policy's rollouts.", ""]
     lines += _demos_sources(frames)
+    lines += _bundles(frames)
     lines += _policy_mismatches(frames)
     lines += _fit_mismatches(frames)
     for p in protocols:

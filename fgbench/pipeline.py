@@ -92,8 +92,18 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
     task's default_demos), or on every demo of a robomimic file (fgbench.dataset_import):
     `demos_file`, else the task file's `[demos] files` entry of the modality, which then also
     decides for every protocol's policy."""
+    from fgbench import bundle
+
     config = policy_config(task, modality, **overrides)
     demos_file = demos_file or get_task(task).demos.get("files", {}).get(modality)
+    if not bundle.retrain_asked():
+        shipped = bundle.bundled_policy(policy_identity(task, modality, n_demos, demos_file, **overrides))
+        if shipped is not None:
+            return shipped
+    if bundle.no_simulator():
+        raise FgbenchError(f"no imported bundle has the {task}/{modality} policy this profile asks for, and "
+                           f"{bundle.NO_SIM}=1 (a run on a bundle) forbids training one: the bundle was made with "
+                           "another profile or policy config")
     if demos_file is not None:
         from fgbench.dataset_import import imported_demos
 
@@ -134,6 +144,26 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
         return measured
 
     return cache.ensure(path, make, force=force)
+
+
+def policy_identity(task: str, modality: str, n_demos: int | None = None, demos_file: str | Path | None = None,
+                    **overrides) -> str:
+    """What a policy checkpoint is, named without its demos' bytes (which differ between CPUs): its
+    training config and how its demos are made (the demo cache name, which holds the demo config,
+    the expert's code and the render revision; or an imported file's name and hash). A bundled or
+    shipped checkpoint stands in for the one `ensure_policy` would train when the identities match."""
+    config = policy_config(task, modality, **overrides)
+    demos_file = demos_file or get_task(task).demos.get("files", {}).get(modality)
+    if demos_file is not None:
+        from fgbench.dataset_import import imported_demos
+
+        demos = imported_demos(demos_file, task, modality).source
+    else:
+        from fgbench.demos import demo_path
+
+        n = default_demos(task) if n_demos is None else n_demos
+        demos = demo_path(DemoConfig(task, modality=modality, n=n)).name
+    return cache.config_hash("policy identity", config.hashed(), demos)
 
 
 def demos_source(policy_path: Path) -> str:

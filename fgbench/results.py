@@ -17,9 +17,10 @@ def results_dir() -> Path:
     return Path(os.environ.get("FGBENCH_RESULTS", "results"))
 
 
-# Key columns added after tables were first written, and what their rows meant: every row before
-# them came from the one policy each cell had, an MLP trained with seed 0.
-COLUMN_DEFAULTS = {"policy_seed": 0, "policy_class": "bc", "demos_source": "scripted expert"}
+# Columns added after tables were first written, and what their rows meant: every row before them
+# came from the one policy each cell had, an MLP trained with seed 0 on fgbench's own demos, rolled
+# out on the machine that wrote the table (no bundle).
+COLUMN_DEFAULTS = {"policy_seed": 0, "policy_class": "bc", "demos_source": "scripted expert", "bundle": ""}
 
 
 def with_defaults(table: pd.DataFrame, columns=COLUMN_DEFAULTS) -> pd.DataFrame:

@@ -19,6 +19,7 @@ import numpy as np
 
 from fgbench import cache
 from fgbench.envs import EnvConfig, TaskEnv, env_args, render_key
+from fgbench.errors import FgbenchError
 from fgbench.episode import run_steps
 from fgbench.hdf5io import Episode, read_dataset, write_dataset
 from fgbench.parallel import run_parallel
@@ -138,9 +139,13 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
 
 
 def rollout_path(policy_path: Path, config: CollectConfig) -> Path:
+    return rollout_key(config, cache.file_hash(policy_path))
+
+
+def rollout_key(config: CollectConfig, policy_hash: str) -> Path:
+    """Where the rollouts of `config` by the policy whose file hash is `policy_hash` are cached."""
     name = f"{config.task}-{config.modality}-{config.condition}"
-    return cache.artifact_path("rollouts", name, config.hashed(), cache.file_hash(policy_path),
-                               *render_key(config.env_config))
+    return cache.artifact_path("rollouts", name, config.hashed(), policy_hash, *render_key(config.env_config))
 
 
 def collect(policy_path: str | Path, config: CollectConfig, workers: int | None = None, out: Path | None = None,
@@ -154,13 +159,17 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
     policy_path = Path(policy_path)
     policy = load_policy(policy_path)
     if policy.config.task != config.task or policy.config.modality != config.modality:
-        from fgbench.errors import FgbenchError
-
         raise FgbenchError(f"{policy_path} is a {policy.config.task}/{policy.config.modality} policy, "
                            f"not {config.task}/{config.modality}")
     path = Path(out) if out else rollout_path(policy_path, config)
 
     def make(tmp: Path) -> dict:
+        from fgbench.bundle import NO_SIM, no_simulator
+
+        if no_simulator():
+            raise FgbenchError(f"the rollouts of {config.task}/{config.modality}/{config.condition} ({path.name}) are "
+                               f"not in the cache, and {NO_SIM}=1 (a run on a bundle) forbids simulating them: the "
+                               "bundle was made with another profile or policy; run without --bundle to collect them")
         phash = cache.file_hash(policy_path)
         jobs = [(str(policy_path), phash, config, config.seed + i) for i in range(config.n)]
         episodes = run_parallel(run_policy_episode, jobs, workers=workers,

@@ -55,6 +55,7 @@ class RolloutSets:
     skipped: dict[str, str] = field(default_factory=dict)  # test condition -> why it has no rollouts
     policy_seed: int = 0  # which of the profile's policies of the cell (policy_for)
     demos_source: str = COLUMN_DEFAULTS["demos_source"]  # what the policy learnt from (fgbench.pipeline)
+    bundle: str = COLUMN_DEFAULTS["bundle"]  # the imported bundle the policy came from (manifest sha256), if any
 
     @property
     def conditions(self) -> list[str]:
@@ -87,9 +88,15 @@ def policy_for(task: str, modality: str, profile: Profile, workers: int | None =
     if not 0 <= policy_seed < profile.policy_seeds:
         raise FgbenchError(f"policy seed {policy_seed} is not one of the profile {profile.name!r}'s "
                            f"{profile.policy_seeds} (policy_seeds = {profile.policy_seeds})")
+    return ensure_policy(task, modality, n_demos=profile.demos, workers=workers,
+                         **policy_overrides(profile, modality, policy_seed))
+
+
+def policy_overrides(profile: Profile, modality: str, policy_seed: int) -> dict:
+    """The PolicyConfig overrides of the profile's policy `policy_seed` of a `modality` cell."""
     overrides = dict(profile.policy_config.get(modality, {}))
     overrides["seed"] = int(overrides.get("seed", 0)) + policy_seed
-    return ensure_policy(task, modality, n_demos=profile.demos, workers=workers, **overrides)
+    return overrides
 
 
 def collect_condition(policy: str | Path, config, workers: int | None = None) -> tuple[list[Rollout], str]:
@@ -100,15 +107,11 @@ def collect_condition(policy: str | Path, config, workers: int | None = None) ->
     return load_rollouts(path, with_frames=config.record_frames), cache.file_hash(path)
 
 
-def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
-                 include_test: bool = True, policy_seed: int = 0) -> RolloutSets:
-    """The train, calib and (unless include_test=False: the restart and timing protocols need only
-    a fitted, calibrated detector) test sets of (task, modality) for the cell's policy `policy_seed`,
-    collected or found in the cache. Every policy meets the same seeded episodes."""
+def rollout_plan(task: str, modality: str, profile: Profile, include_test: bool = True) -> tuple[dict, dict[str, str]]:
+    """The rollouts a cell's policy meets: {"train" | "calib" | "test/<condition>": CollectConfig}
+    and {test condition: why it has none}. Every policy of the cell meets the same seeded episodes."""
     spec = get_task(task)
-    policy = policy_for(task, modality, profile, workers, policy_seed)
     frames = records_frames(profile, modality)
-    files, loaded = {}, {}
     plan = [("train", IN_DOMAIN, None), ("calib", IN_DOMAIN, None)]
     skipped = {}
     planned = {}  # (what a low-dim policy sees, disturbance) -> the condition that collects it
@@ -123,16 +126,30 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
                               f"identical to {same_as}'s (record_frames = true keeps it, for image detectors)")
                 continue
         plan.append(("test", variant, disturbance))
+    configs = {}
     for split, variant, disturbance in plan:
         config = collection_config(task, modality, profile, split, variant, disturbance)
-        key = split if split != "test" else f"test/{config.condition}"
+        configs[split if split != "test" else f"test/{config.condition}"] = config
+    return configs, skipped
+
+
+def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
+                 include_test: bool = True, policy_seed: int = 0) -> RolloutSets:
+    """The train, calib and (unless include_test=False: the restart and timing protocols need only
+    a fitted, calibrated detector) test sets of (task, modality) for the cell's policy `policy_seed`,
+    collected or found in the cache (`rollout_plan`)."""
+    policy = policy_for(task, modality, profile, workers, policy_seed)
+    configs, skipped = rollout_plan(task, modality, profile, include_test)
+    files, loaded = {}, {}
+    for key, config in configs.items():
         loaded[key], files[key] = collect_condition(policy, config, workers)
     test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
     files["policy"] = cache.file_hash(policy)
+    from fgbench.bundle import bundle_of
     from fgbench.pipeline import demos_source
 
     return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped,
-                       policy_seed=policy_seed, demos_source=demos_source(policy))
+                       policy_seed=policy_seed, demos_source=demos_source(policy), bundle=bundle_of(policy))
 
 
 # -- fitting, calibrating, and the fitted-detector store ----------------------------------------

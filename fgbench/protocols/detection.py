@@ -75,7 +75,7 @@ def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int],
 def _base_row(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> dict:
     config = profile.detector_config.get(detector, {})
     return {"task": task, "modality": modality, "policy_seed": sets.policy_seed, "demos_source": sets.demos_source,
-            "profile": profile.name,
+            "bundle": sets.bundle, "profile": profile.name,
             "detector": detector, "detector_kind": get_detector(detector).traits(**config).kind, "seed": seed,
             "detector_config": json.dumps(config, sort_keys=True), "rollout_files": json.dumps(sets.files)}
 
