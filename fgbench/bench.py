@@ -48,7 +48,7 @@ MODULE_GROUPS = {  # for rows of skipped or failed tests, which carry no extra_i
     "test_detector_latency": "latency", "test_monitoring_overhead": "overhead",
     "test_rollout_throughput": "throughput", "test_rendering": "rendering", "test_training": "training",
     "test_scaling": "scaling", "test_sharing": "training",
-    "test_control_step": "throughput",
+    "test_control_step": "throughput", "test_bundle_scoring": "throughput",
 }
 COLUMNS = ["group", "id", "figure", "value", "unit", "kind", "baseline", "ratio", "baseline_2", "ratio_2", "target", "met",
            "status", "notes", "peak_rss_mb", "peak_rss_growth_mb", "worker_peak_rss_mb", "rounds", "round_median_s",

@@ -288,15 +288,57 @@ def _registered() -> list[dict]:
     return out
 
 
+# The checkpoints shipped with fgbench (`fgbench bundle ship`): the repository's policies/ folder
+SHIPPED = Path(__file__).resolve().parent.parent / "policies"
+SHIPPED_INDEX = "index.json"
+
+
+def _shipped() -> list[dict]:
+    try:
+        return json.loads((SHIPPED / SHIPPED_INDEX).read_text())["policies"]
+    except (OSError, ValueError, KeyError):
+        return []
+
+
 def bundled_policy(identity: str) -> Path | None:
-    """The cached checkpoint an imported bundle registered under `identity`, if its bytes are intact."""
-    for record in _registered():
-        for policy in record["policies"]:
-            if policy["identity"] == identity:
-                path = cache.cache_root() / policy["path"]
-                if path.is_file() and cache.file_hash(path) == policy["sha256"][:16]:
-                    return path
+    """A checkpoint that stands in for training the policy `identity` names: one an imported bundle
+    registered, else one shipped in the repository's policies/ folder; only if its bytes are intact."""
+    candidates = [(cache.cache_root() / p["path"], p["sha256"]) for record in _registered() for p in record["policies"]
+                  if p["identity"] == identity]
+    candidates += [(SHIPPED / p["file"], p["sha256"]) for p in _shipped() if p["identity"] == identity]
+    for path, digest in candidates:
+        if path.is_file() and cache.file_hash(path) == digest[:16]:
+            return path
     return None
+
+
+def ship_policies(profile, cells: list[tuple[str, str]], out: Path = SHIPPED, workers: int | None = None,
+                  log=print) -> Path:
+    """Copy the profile's policy checkpoints of `cells` (trained first where not cached) into `out`
+    with an index of their identities: committed there, they spare a fresh clone demos and training."""
+    import shutil
+
+    from fgbench.protocols.common import policy_for
+
+    out.mkdir(parents=True, exist_ok=True)
+    index_path = out / SHIPPED_INDEX
+    try:
+        entries = {p["file"]: p for p in json.loads(index_path.read_text())["policies"]}
+    except (OSError, ValueError, KeyError):
+        entries = {}
+    for task, modality in cells:
+        for policy_seed in range(profile.policy_seeds):
+            policy = Path(policy_for(task, modality, profile, workers, policy_seed))
+            name = f"{task}-{modality}-{profile.name}-p{policy_seed}.pt"
+            shutil.copyfile(policy, out / name)
+            entries[name] = {"file": name, "task": task, "modality": modality, "profile": profile.name,
+                             "policy_seed": policy_seed, "sha256": cache.sha256(policy),
+                             "identity": _identity_for(task, modality, profile, policy_seed)}
+            log(f"shipped {task}/{modality} policy {policy_seed}: {out / name} ({policy.stat().st_size / 1e6:.1f} MB)")
+    with cache.atomic_path(index_path) as tmp:
+        tmp.write_text(json.dumps({"policies": sorted(entries.values(), key=lambda p: p["file"])}, indent=1,
+                                  sort_keys=True) + "\n")
+    return index_path
 
 
 def bundle_of(policy_path: str | Path) -> str:
@@ -312,20 +354,23 @@ def bundle_profile(source: str | Path):
     """The Profile a bundle's rollouts were collected under (the same for every file of a folder)."""
     from fgbench.profile import Profile
 
-    profiles = {}
-    for path in bundle_files(source):
-        import h5py
+    import h5py
 
+    profiles, sims = {}, set()
+    for path in bundle_files(source):
         try:
             with h5py.File(path, "r") as f:
-                fields = json.loads(str(f.attrs["manifest"]))["profile"]
+                manifest = json.loads(str(f.attrs["manifest"]))
         except (OSError, KeyError, ValueError) as exc:
             raise BundleError(f"{path}: cannot be read as a bundle ({exc}); download it again") from None
-        profiles[json.dumps(fields, sort_keys=True)] = fields
+        profiles[json.dumps(manifest["profile"], sort_keys=True)] = manifest["profile"]
+        sims |= {m["config"]["sim"] for m in manifest["members"] if m["role"] == "rollouts"}
     if len(profiles) != 1:
         raise BundleError(f"{source}: its files were made under {len(profiles)} different profiles; "
                           "run them as separate folders")
-    fields = next(iter(profiles.values()))
+    fields = dict(next(iter(profiles.values())))
+    if len(sims) == 1:  # the control-step path the rollouts were collected on: their cache keys hold it
+        fields["sim"] = sims.pop()
     return Profile.parse({k: v for k, v in fields.items() if v is not None}, source=f"bundle {Path(source).name}")
 
 

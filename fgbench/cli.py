@@ -628,6 +628,26 @@ def bundle_export(
     _guard(B.export_bundles, prof, cells, out, workers=workers, log=_log)
 
 
+@bundle_app.command("ship")
+def bundle_ship(
+    profile: str = typer.Option("default", "--profile", "-p", help="The profile whose policies to ship."),
+    cell: Optional[List[str]] = typer.Option(None, "--cell", help="task/modality (repeatable; default: every "
+                                             "cell of the profile)."),
+    out: Optional[Path] = typer.Option(None, help="Folder (default: the repository's policies/)."),
+    workers: Optional[int] = typer.Option(None, help="Worker processes for anything not yet cached (default: 2)."),
+) -> None:
+    """Copy a profile's policy checkpoints into policies/ with their identities, for committing: a fresh
+    clone's `run` then skips demos and training wherever a checkpoint's identity matches (--retrain trains)."""
+    from fgbench import bundle as B
+    from fgbench.profile import PROFILES, Profile
+    from fgbench.taskspec import MODALITIES
+
+    prof = _guard(PROFILES.get, profile)
+    prof.apply_sim()
+    cells = _guard(Profile.cells, tuple(cell)) if cell else [(t, m) for m in MODALITIES for t in prof.tasks(m)]
+    _guard(B.ship_policies, prof, cells, out or B.SHIPPED, workers=workers, log=_log)
+
+
 @bundle_app.command("import")
 def bundle_import(
     source: Path = typer.Argument(..., help="A bundle file, or the folder `fgbench bundle export` wrote."),

@@ -50,6 +50,23 @@ def bundled(tmp_path_factory):
     return root / "bundle", root / "results"
 
 
+def test_shipped_policies_spare_demos_and_training_unless_retrain(bundled, tmp_path, monkeypatch):
+    from fgbench.protocols.common import policy_for
+
+    folder, _ = bundled
+    monkeypatch.setenv("FGBENCH_CACHE", str(folder.parent / "cache"))  # where the policy was trained
+    index = B.ship_policies(_profile(), [("lift", "low_dim")], tmp_path / "policies", log=lambda *_: None)
+    (entry,) = json.loads(index.read_text())["policies"]
+    monkeypatch.setattr(B, "SHIPPED", tmp_path / "policies")
+    monkeypatch.setenv("FGBENCH_CACHE", str(tmp_path / "cache"))  # a fresh clone's empty cache
+    assert policy_for("lift", "low_dim", _profile()) == tmp_path / "policies" / entry["file"]
+    assert not (tmp_path / "cache" / "demos").exists()
+    monkeypatch.setenv(B.RETRAIN, "1")
+    monkeypatch.setenv(B.NO_SIM, "1")  # so that the retraining it asks for stops at once
+    with pytest.raises(B.FgbenchError, match="forbids training"):
+        policy_for("lift", "low_dim", _profile())
+
+
 def _snapshot(cache: Path) -> dict:
     return {str(p.relative_to(cache)): p.stat().st_mtime_ns for p in cache.rglob("*")} if cache.exists() else {}
 
