@@ -96,7 +96,7 @@ def ensure_policy(task: str, modality: str, n_demos: int | None = None, workers:
 
     config = policy_config(task, modality, **overrides)
     demos_file = demos_file or get_task(task).demos.get("files", {}).get(modality)
-    if not bundle.retrain_asked():
+    if not (force or bundle.retrain_asked()):
         shipped = bundle.bundled_policy(policy_identity(task, modality, n_demos, demos_file, **overrides))
         if shipped is not None:
             return shipped

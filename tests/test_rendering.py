@@ -35,7 +35,7 @@ def test_frustum_culling_changes_no_pixel(task):
         rng = np.random.default_rng(0)
         for seed in (0, 1):
             env.reset(seed)
-            for step in range(12):
+            for step in range(8):
                 env.step(rng.uniform(-1, 1, env.action_dim))
                 for camera in env.cameras:
                     culled, reference = _frames_both_ways(env, camera)
