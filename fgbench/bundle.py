@@ -59,10 +59,6 @@ def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _canonical(obj) -> bytes:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()
-
-
 # -- export ---------------------------------------------------------------------------------------
 def export_bundles(profile, cells: list[tuple[str, str]], out: str | Path, workers: int | None = None,
                    log=print) -> list[Path]:
