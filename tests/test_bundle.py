@@ -91,6 +91,10 @@ def test_a_bundle_scores_the_same_rows_without_a_simulator(bundled, tmp_path, mo
         {m["name"] for m in manifest["members"] if m["role"] == "rollouts"}
     rows = pd.read_csv(tmp_path / "results" / "bundletest" / "detection.csv")
     assert set(rows.bundle) == {B.bundle_id(file)}
+    board = tmp_path / "leaderboard.md"
+    made_board = CliRunner().invoke(app, ["leaderboard", "--profile", "bundletest", "--out", str(board)])
+    assert made_board.exit_code == 0, made_board.output
+    assert f"- lift/low_dim: `{B.bundle_id(file)}`" in board.read_text()  # the tables cite their bundle
     # the bundle's readable index says what each rollout file holds
     with h5py.File(file, "r") as f:
         train = f["rollouts/policy_0/train"]
