@@ -326,7 +326,8 @@ def ship_policies(profile, cells: list[tuple[str, str]], out: Path = SHIPPED, wo
         for policy_seed in range(profile.policy_seeds):
             policy = Path(policy_for(task, modality, profile, workers, policy_seed))
             name = f"{task}-{modality}-{profile.name}-p{policy_seed}.pt"
-            shutil.copyfile(policy, out / name)
+            if policy.resolve() != (out / name).resolve():  # shipping again finds the shipped file itself
+                shutil.copyfile(policy, out / name)
             entries[name] = {"file": name, "task": task, "modality": modality, "profile": profile.name,
                              "policy_seed": policy_seed, "sha256": cache.sha256(policy),
                              "identity": _identity_for(task, modality, profile, policy_seed)}

@@ -58,6 +58,8 @@ def test_shipped_policies_spare_demos_and_training_unless_retrain(bundled, tmp_p
     index = B.ship_policies(_profile(), [("lift", "low_dim")], tmp_path / "policies", log=lambda *_: None)
     (entry,) = json.loads(index.read_text())["policies"]
     monkeypatch.setattr(B, "SHIPPED", tmp_path / "policies")
+    again = B.ship_policies(_profile(), [("lift", "low_dim")], tmp_path / "policies", log=lambda *_: None)
+    assert json.loads(again.read_text())["policies"] == [entry]  # shipping twice: the shipped file is the policy
     monkeypatch.setenv("FGBENCH_CACHE", str(tmp_path / "cache"))  # a fresh clone's empty cache
     assert policy_for("lift", "low_dim", _profile()) == tmp_path / "policies" / entry["file"]
     assert not (tmp_path / "cache" / "demos").exists()
