@@ -168,6 +168,20 @@ class EnvConfig:
     sim: str = field(default_factory=default_sim)  # "fast" or "reference" (SIM_PATHS)
 
 
+class _SuccessRecorder:
+    """An environment's `_check_success`, remembering its last answer. Every task's reward() checks
+    success after the step's physics; checking again for TaskEnv.step's success cost a quarter of a
+    tool_hang control step (its check tests contacts)."""
+
+    def __init__(self, check):
+        self.check = check
+        self.last: bool | None = None
+
+    def __call__(self):
+        self.last = self.check()
+        return self.last
+
+
 class TaskEnv:
     """One robosuite environment of a (task, variant, modality), seeded per reset."""
 
@@ -210,6 +224,8 @@ class TaskEnv:
                 ) from exc
             raise
         self._robosuite_version = robosuite.__version__
+        self._success = _SuccessRecorder(self.env._check_success)
+        self.env._check_success = self._success  # reward() asks it after each step; step() reuses the answer
         self.action_dim = int(self.env.action_dim)
         self._fast = self._fast_step(config.sim)
         self.seed: int | None = None
@@ -273,8 +289,10 @@ class TaskEnv:
         if action.shape != (self.action_dim,):
             raise FgbenchError(f"action has shape {action.shape}; {self.config.task} takes ({self.action_dim},)")
         bind_render_context(self.env.sim)
+        self._success.last = None
         raw, reward, _, _ = (self._fast.step if self._fast is not None else self.env.step)(action)
-        return self._observe(raw), float(reward), self.is_success()
+        success = self._success.last if self._success.last is not None else self.is_success()
+        return self._observe(raw), float(reward), bool(success)
 
     def displace(self, disturbance) -> dict[str, np.ndarray]:
         """Apply a "displace" disturbance now: move the object on its free joint by its offset, stop

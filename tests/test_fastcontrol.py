@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from fgbench import envs
 from fgbench.envs import EnvConfig, TaskEnv
 from fgbench.errors import FgbenchError
-from fgbench.fastcontrol import FastStep, _osc_torques, _world_goal, unsupported_reason
+from fgbench.fastcontrol import FastStep, _osc_torques, _SharedClock, _world_goal, unsupported_reason
 from fgbench.rollout import CollectConfig, rollout_path
 from fgbench.sim import default_sim
 
@@ -73,6 +73,7 @@ def test_a_replay_follows_the_reference_path(task):
     assert reference.sim_path == "reference" and fast.sim_path == "fast"
     actions = np.random.default_rng(2).uniform(-0.5, 0.5, (50, reference.action_dim))
     obs_r, obs_f = reference.reset(4), fast.reset(4)
+    assert isinstance(_SharedClock.of(fast.env), _SharedClock)  # the substeps without a sensor read are skipped
     for a in actions:
         (obs_r, reward_r, success_r), (obs_f, reward_f, success_f) = reference.step(a), fast.step(a)
         np.testing.assert_allclose(fast.env.sim.data.qpos, reference.env.sim.data.qpos, rtol=0, atol=1e-6)
@@ -84,6 +85,25 @@ def test_a_replay_follows_the_reference_path(task):
     assert reference.env.cur_time == fast.env.cur_time
     reference.close()
     fast.close()
+
+
+def test_success_is_the_check_reward_made_after_the_step():
+    """TaskEnv.step reports the success robosuite's reward() checked after the step's physics (not a
+    second check): True once the cube is lifted, False again once it is put back, on both paths."""
+    for sim in ("reference", "fast"):
+        with TaskEnv(EnvConfig("lift", sim=sim)) as env:
+            env.reset(1)
+            hold = np.zeros(env.action_dim)
+            assert env.step(hold)[2] is False
+            cube = env.env.sim.data.get_joint_qpos("cube_joint0").copy()
+            lifted = cube.copy()
+            lifted[2] += 0.2
+            env.env.sim.data.set_joint_qpos("cube_joint0", lifted)
+            _, reward, success = env.step(hold)  # still well above the table after one step's fall
+            assert success is True and reward > 0 and env.env._check_success()
+            env.env.sim.data.set_joint_qpos("cube_joint0", cube)
+            _, reward, success = env.step(hold)
+            assert success is False and reward == 0 and not env.env._check_success()
 
 
 def test_the_fast_path_is_deterministic_and_survives_hard_resets():
