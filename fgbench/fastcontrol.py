@@ -6,11 +6,8 @@ Jacobian several times per substep, so the physics is a small part of an `env.st
 keeps robosuite for everything that happens once per control step: the policy substep (where each
 controller sets its goal from the action), the observables, reward and success. It computes the
 torques of the other substeps itself, with robosuite's formulas: one `mj_jacSite` per arm and one
-`mj_fullM`, then the operational-space law in one numba function (`_osc_torques`). robosuite also
-updates every observable on every substep, though each reads its sensor on one substep of the
-control step; where all share one clock (`_SharedClock`), only the substeps where something
-happens run robosuite's update. The trajectories are robosuite's (tests/test_fastcontrol.py:
-torques to 1e-8, joint positions after 50 steps to 1e-6, every observable's clock to the bit).
+`mj_fullM`, then the operational-space law in one numba function (`_osc_torques`). The trajectories
+are robosuite's (tests/test_fastcontrol.py: torques to 1e-8, joint positions after 50 steps to 1e-6).
 
 `unsupported_reason(env)` says why an environment must take robosuite's own step instead (another
 controller, an interpolator, a mobile base, full physics); `TaskEnv` then falls back with a notice.
@@ -139,8 +136,7 @@ class FastStep:
         sim.step1()
         env._pre_action(action, policy_step=True)
         sim.step2()
-        clock = _SharedClock.of(env)
-        clock.tick(env)
+        env._update_observables()
         goals = [_world_goal(arm.controller) for arm in self._arms]
         for _ in range(self._substeps - 1):
             mujoco.mj_step1(m, d)
@@ -153,68 +149,10 @@ class FastStep:
                              c.initial_joint, c.uncoupling, NULLSPACE_KP, arm.actuators, arm.ctrl_low,
                              arm.ctrl_high, d.ctrl)
             mujoco.mj_step2(m, d)
-            clock.tick(env)
-        clock.write_back()
+            env._update_observables()
         env.cur_time += env.control_timestep
         reward, done, info = env._post_action(action)
         return env._get_observations(), reward, done, info
-
-
-class _SharedClock:
-    """The sampling clock of a robosuite environment's observables, advanced one substep at a time.
-
-    robosuite's `_update_observables` adds the model timestep to every observable's timer on every
-    substep; an observable reads its sensor on the first substep after its timer was reset (no
-    delay) and resets once the timer reaches its sampling period: two substeps of the 25 in a
-    control step do anything. When every enabled observable has no delay and the same period and
-    timer (robosuite's default, 20 Hz), this clock adds the timestep to one float on the other
-    substeps, with the same floating-point additions, and runs robosuite's update on those two,
-    after writing the timer back into every observable. Otherwise (`of` finds them apart) every
-    substep runs robosuite's update, as robosuite does."""
-
-    def __init__(self, observables: list, timer: float, sampled: bool, period: float, dt: float):
-        self.observables = observables
-        self.timer, self.sampled, self.period, self.dt = timer, sampled, period, dt
-
-    @classmethod
-    def of(cls, env) -> "_SharedClock | _EveryUpdate":
-        from robosuite.utils.observables import NO_DELAY
-
-        observables = [o for o in env._observables.values() if o.is_enabled()]
-        if not observables:
-            return _EveryUpdate()
-        first = observables[0]
-        state = (first._time_since_last_sample, first._sampled, first._sampling_timestep)
-        for o in observables:
-            if o._delayer is not NO_DELAY or o._current_delay != 0.0 or \
-                    (o._time_since_last_sample, o._sampled, o._sampling_timestep) != state:
-                return _EveryUpdate()
-        return cls(observables, *state, dt=env.model_timestep)
-
-    def tick(self, env) -> None:
-        """One substep's `env._update_observables()`."""
-        after = self.timer + self.dt
-        if (not self.sampled and self.period >= after) or after >= self.period:  # a read or a reset
-            self.write_back()
-            env._update_observables()
-            self.timer, self.sampled = self.observables[0]._time_since_last_sample, self.observables[0]._sampled
-        else:
-            self.timer = after
-
-    def write_back(self) -> None:
-        for o in self.observables:
-            o._time_since_last_sample = self.timer
-
-
-class _EveryUpdate:
-    """The clock for observables that do not share one: robosuite's update on every substep."""
-
-    @staticmethod
-    def tick(env) -> None:
-        env._update_observables()
-
-    def write_back(self) -> None:
-        pass
 
 
 def _world_goal(controller) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from fgbench import envs
 from fgbench.envs import EnvConfig, TaskEnv
 from fgbench.errors import FgbenchError
-from fgbench.fastcontrol import FastStep, _osc_torques, _SharedClock, _world_goal, unsupported_reason
+from fgbench.fastcontrol import FastStep, _osc_torques, _world_goal, unsupported_reason
 from fgbench.rollout import CollectConfig, rollout_path
 from fgbench.sim import default_sim
 
@@ -73,7 +73,6 @@ def test_a_replay_follows_the_reference_path(task):
     assert reference.sim_path == "reference" and fast.sim_path == "fast"
     actions = np.random.default_rng(2).uniform(-0.5, 0.5, (50, reference.action_dim))
     obs_r, obs_f = reference.reset(4), fast.reset(4)
-    assert isinstance(_SharedClock.of(fast.env), _SharedClock)  # the substeps without a sensor read are skipped
     for a in actions:
         (obs_r, reward_r, success_r), (obs_f, reward_f, success_f) = reference.step(a), fast.step(a)
         np.testing.assert_allclose(fast.env.sim.data.qpos, reference.env.sim.data.qpos, rtol=0, atol=1e-6)
