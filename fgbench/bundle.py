@@ -64,21 +64,20 @@ def export_bundles(profile, cells: list[tuple[str, str]], out: str | Path, worke
                    log=print) -> list[Path]:
     """Write one bundle per cell of `profile` into the folder `out`: its policies (every policy
     seed) and their train, calib and test rollouts, collected or trained first where not cached."""
-    from fgbench.protocols.common import policy_for, rollout_plan
-    from fgbench.rollout import collect
+    from fgbench.protocols.common import collect_plan, policy_for
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for task, modality in cells:
         members, index = [], {}
-        configs, skipped = rollout_plan(task, modality, profile)
         for policy_seed in range(profile.policy_seeds):
             policy = policy_for(task, modality, profile, workers, policy_seed)
+            configs, paths, _, skipped = collect_plan(policy, task, modality, profile, workers)
             members.append(_member(policy, "policy", policy_seed, "policy", skipped=skipped,
                                    identity=_identity_for(task, modality, profile, policy_seed)))
             for key, config in configs.items():
-                path = collect(policy, config, workers=workers)
+                path = paths[key]
                 members.append(_member(path, "rollouts", policy_seed, key, config=asdict(config)))
                 index[(policy_seed, key)] = path
         path = out / f"{task}-{modality}{SUFFIX}"
@@ -138,11 +137,9 @@ def _write(path: Path, manifest: dict, index: dict) -> None:
 
 def _write_index(group, rollout_path: Path) -> None:
     """Per-rollout outcomes of a rollout file, as arrays a reader sees without unpacking it."""
-    import h5py
+    from fgbench.data import rollout_outcomes
 
-    with h5py.File(rollout_path, "r") as f:
-        demos = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[1]))
-        rows = [dict(f["data"][d].attrs) for d in demos]
+    rows = rollout_outcomes(rollout_path)
     for name in ("seed", "success", "first_success_step", "disturbance_start"):
         group.create_dataset(name, data=np.array([r.get(name, -1) for r in rows]))
     group.create_dataset("length", data=np.array([int(r["num_samples"]) for r in rows]))

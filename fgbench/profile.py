@@ -23,7 +23,12 @@ class Profile:
     demos: int | None = None  # expert demos per policy (None: each task's own, tasks/<task>.toml [demos] n, else 50)
     train_rollouts: int = 50  # in-domain rollouts; detectors train on their successes
     calib_rollouts: int = 40  # in-domain rollouts; their successes calibrate the threshold
-    test_rollouts: int = 30  # per condition
+    test_rollouts: int = 30  # per condition (where test_cap is set: per batch)
+    # Adaptive test sets: where set, a condition's test rollouts grow in seeded batches of
+    # test_rollouts until both classes reach the pool floor (protocols.common.MIN_CLASS_COUNT), the
+    # condition holds test_cap rollouts, or its outcomes so far say the cap cannot get there
+    # (protocols.common.batch_stop). None: test_rollouts per condition, one batch.
+    test_cap: int | None = None
     record_frames: bool = False  # detector-camera frames for low_dim rollouts (image detectors need them)
     sim: str | None = None  # control-step path, "fast" or "reference"; None: --sim / FGBENCH_SIM, else fast
     alpha: float = 0.05  # nominal false-alarm rate of the calibrated threshold
@@ -77,6 +82,10 @@ class Profile:
             cls.cells(entries)  # a malformed cell fails when the profile loads, not an hour into a run
         if not isinstance(profile.policy_seeds, int) or profile.policy_seeds < 1:
             raise SpecError(f"{source}: policy_seeds must be an integer >= 1 (got {profile.policy_seeds!r})")
+        if profile.test_cap is not None and (not isinstance(profile.test_cap, int)
+                                             or profile.test_cap < profile.test_rollouts):
+            raise SpecError(f"{source}: test_cap must be an integer >= test_rollouts ({profile.test_rollouts}), "
+                            f"got {profile.test_cap!r}; leave it out for fixed-size test sets")
         if profile.sim is not None and profile.sim not in ("fast", "reference"):
             raise SpecError(f"{source}: sim {profile.sim!r} unknown; choose from fast, reference")
         return profile

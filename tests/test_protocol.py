@@ -198,3 +198,63 @@ def test_fit_version_sees_the_helper_modules_a_detector_imports(monkeypatch):
         assert D.fit_version(user) != before[user]
         assert D.fit_version("random") == before["random"]  # sanity.py imports neither
         monkeypatch.setattr(Path, "read_text", real_read)
+
+
+def test_batch_stop_grows_a_test_set_only_while_the_floor_is_within_the_cap():
+    from fgbench.protocols.common import batch_stop
+
+    assert batch_stop(3, 27, None).startswith("fixed size")  # no test_cap: one batch, as before
+    assert batch_stop(20, 40, 150) == "both classes reached 20"
+    assert batch_stop(12, 138, 150) == "the cap of 150 rollouts reached"
+    assert "one class" in batch_stop(0, 30, 150) and "succeeded" in batch_stop(0, 30, 150)
+    assert "failed" in batch_stop(30, 0, 150)
+    # 2 failures in 30: even 3 would need 200 rollouts for 20; 4 in 30 needs 120 at 5 (optimistic)
+    assert "beyond the cap" in batch_stop(2, 28, 150) and "about 300 rollouts" in batch_stop(2, 28, 150)
+    assert batch_stop(4, 26, 150) is None
+    assert batch_stop(25, 5, 150) is None  # the rarer class may be the successes
+    assert batch_stop(20, 10, 150) is None  # one class at the floor is not enough
+
+
+def test_adaptive_test_sets_grow_in_contiguous_seeded_batches_and_say_why_they_stopped(monkeypatch):
+    """With a test_cap, each condition gets more seeded batches exactly while batch_stop says so; the
+    first batch is the fixed-size set's (same cache entry), the seeds run on without a gap, a second
+    call collects nothing, and detection rows record each condition's seeds, counts and stop."""
+    from fgbench import cache
+    from fgbench.profile import PROFILES
+    from fgbench.protocols import common
+    from fgbench.protocols.detection import evaluate
+
+    monkeypatch.setattr(common, "MIN_CLASS_COUNT", 2)  # a floor smoke-sized sets can reach
+    fixed = PROFILES.get("smoke").with_overrides(policy_seeds=1)
+    adaptive = fixed.with_overrides(test_cap=8)
+    sets = common.collect_sets("lift", "low_dim", adaptive, workers=2)
+    plan, _ = common.rollout_plan("lift", "low_dim", fixed)
+    assert set(sets.test_sets) == {k.removeprefix("test/") for k in plan if k.startswith("test/")}
+    for condition, record in sets.test_sets.items():
+        mine = [r for r in sets.test if r.condition == condition]
+        assert [r.seed for r in mine] == list(range(record.first_seed, record.first_seed + record.rollouts))
+        assert record.first_seed == plan[f"test/{condition}"].seed and record.rollouts <= 8
+        assert sum(not r.success for r in mine) == record.failures
+        outcomes = [r.success for r in mine]
+        for k in range(1, record.batches):  # after each earlier batch the rule asked for another
+            seen = outcomes[:4 * k]
+            assert common.batch_stop(seen.count(False), seen.count(True), 8) is None
+        assert record.stop == common.batch_stop(record.failures, record.successes, 8)
+        assert sets.files[f"test/{condition}"] == common.collect_sets("lift", "low_dim", fixed, workers=1).files[
+            f"test/{condition}"]  # batch 0 is the fixed-size set
+    assert any(r.batches > 1 for r in sets.test_sets.values()), "no condition grew: the test proves nothing"
+    before = sorted(p.name for p in (cache.cache_root() / "rollouts").glob("*.hdf5"))
+    again = common.collect_sets("lift", "low_dim", adaptive, workers=1)
+    assert again.files == sets.files and again.test_sets == sets.test_sets
+    assert sorted(p.name for p in (cache.cache_root() / "rollouts").glob("*.hdf5")) == before
+    rows = [r for r in evaluate("episode_length", 0, sets, adaptive, "lift", "low_dim") if r["metric"] == "test_rollouts"]
+    assert {r["pool"]: r["value"] for r in rows} == {f"{c}_within": float(t.rollouts) for c, t in sets.test_sets.items()}
+    assert all(r["reason"] == sets.test_sets[r["pool"].removesuffix("_within")].describe() for r in rows)
+
+
+def test_test_cap_below_a_batch_is_refused_in_one_line():
+    from fgbench.errors import SpecError
+    from fgbench.profile import Profile
+
+    with pytest.raises(SpecError, match="test_cap must be an integer >= test_rollouts"):
+        Profile.parse({"name": "x", "low_dim_tasks": ["lift"], "test_rollouts": 30, "test_cap": 20}, "x.toml")

@@ -4,7 +4,9 @@ store, and the checks on what a detector returns.
 Rollout sets (seeded, cached, fixed-length by default so length carries no label):
     train  in-domain rollouts; detectors fit on their successes (oracles also see the failures)
     calib  in-domain rollouts; their successes set the alarm threshold (split conformal, level α)
-    test   `test_rollouts` per condition: every variant of the task, and every disturbance in-domain
+    test   `test_rollouts` per condition: every variant of the task, and every disturbance in-domain;
+           with the profile's `test_cap`, more seeded batches of that size until both classes
+           reach MIN_CLASS_COUNT (`collect_plan`, `batch_stop`)
 Every protocol collects through `collection_config`, so two protocols that need the same rollouts
 find the same cache entry.
 
@@ -21,14 +23,14 @@ import inspect
 import pickle
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 
 from fgbench import cache, metrics as M
-from fgbench.data import IN_DOMAIN, Rollout, load_rollouts
+from fgbench.data import IN_DOMAIN, Rollout, load_rollouts, rollout_outcomes
 from fgbench.detector import Detector, get_detector
 from fgbench.errors import FgbenchError
 from fgbench.parallel import one_torch_thread
@@ -37,6 +39,7 @@ from fgbench.results import COLUMN_DEFAULTS
 from fgbench.taskspec import get_task
 
 SEED_BASE = {"train": 10_000, "calib": 20_000, "test": 30_000}  # disjoint seed ranges per split
+MIN_CLASS_COUNT = 20  # a pool with fewer failures or successes is insufficient: shown, never ranked
 ERROR_METRIC = "error"  # the metric of the one row that stands for an evaluation that raised
 # Streamed and batch scores of one rollout are the same numbers up to summation order: in float32
 # networks that is ~1e-5 of the activations' scale, so agreement is to 1e-4 of the rollout's
@@ -45,6 +48,28 @@ STREAM_TOLERANCE = 1e-4
 
 
 # -- rollout sets ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ConditionRollouts:
+    """How one condition's test set came to be: `batches` seeded batches from seed `first_seed`
+    (contiguous seeds), their outcomes and why no further batch was rolled out."""
+
+    condition: str
+    first_seed: int
+    batches: int
+    failures: int
+    successes: int
+    stop: str
+
+    @property
+    def rollouts(self) -> int:
+        return self.failures + self.successes
+
+    def describe(self) -> str:
+        last = self.first_seed + self.rollouts - 1
+        return (f"seeds {self.first_seed}-{last} ({self.batches} batch{'es' if self.batches > 1 else ''}): "
+                f"{self.failures} failures, {self.successes} successes; {self.stop}")
+
+
 @dataclass
 class RolloutSets:
     train: list[Rollout]
@@ -56,6 +81,7 @@ class RolloutSets:
     policy_seed: int = 0  # which of the profile's policies of the cell (policy_for)
     demos_source: str = COLUMN_DEFAULTS["demos_source"]  # what the policy learnt from (fgbench.pipeline)
     bundle: str = COLUMN_DEFAULTS["bundle"]  # the imported bundle the policy came from (manifest sha256), if any
+    test_sets: dict[str, ConditionRollouts] = field(default_factory=dict)  # condition -> how its rollouts came to be
 
     @property
     def conditions(self) -> list[str]:
@@ -133,23 +159,75 @@ def rollout_plan(task: str, modality: str, profile: Profile, include_test: bool 
     return configs, skipped
 
 
+def batch_stop(failures: int, successes: int, cap: int | None) -> str | None:
+    """Why a condition's test set, with these outcomes so far, gets no further batch (None: roll out
+    another). It stops when both classes reach MIN_CLASS_COUNT, at `cap` rollouts (None: after the
+    first batch), when every outcome so far is one class, and when even an optimistic projection
+    (one more of the rarer class than seen) needs more than `cap` rollouts to reach the floor. It
+    reads outcomes only, never a detector's score, so it favours no detector."""
+    n, floor = failures + successes, MIN_CLASS_COUNT
+    rarer, rare_count = ("failures", failures) if failures <= successes else ("successes", successes)
+    if cap is None:
+        return "fixed size (the profile sets no test_cap)"
+    if min(failures, successes) >= floor:
+        return f"both classes reached {floor}"
+    if n >= cap:
+        return f"the cap of {cap} rollouts reached"
+    if rare_count == 0:
+        return f"all {n} rollouts {'succeeded' if failures == 0 else 'failed'}: this condition has one class"
+    if n * floor / (rare_count + 1) > cap:
+        return (f"{rare_count} {rarer} in {n}: {floor} would take about {round(n * floor / rare_count)} rollouts, "
+                f"beyond the cap of {cap}")
+    return None
+
+
+def collect_plan(policy: str | Path, task: str, modality: str, profile: Profile, workers: int | None = None,
+                 include_test: bool = True) -> tuple[dict, dict[str, Path], dict[str, ConditionRollouts], dict[str, str]]:
+    """The rollout files of the cell's `rollout_plan` for `policy`, collected or found in the cache,
+    with each test condition grown batch by batch while `batch_stop` says so (the profile's
+    test_cap): {key: CollectConfig}, {key: file}, {condition: ConditionRollouts}, {condition: why
+    skipped}. A condition's batch k > 0 has the key "test/<condition>#k" and the seeds after batch
+    k-1's; the outcomes decide, so every run (and a bundle's import) grows the same batches."""
+    from fgbench.rollout import collect
+
+    planned, skipped = rollout_plan(task, modality, profile, include_test)
+    configs, paths, grown = {}, {}, {}
+    for key, config in planned.items():
+        configs[key], paths[key] = config, collect(policy, config, workers=workers)
+        if not key.startswith("test/"):
+            continue
+        outcomes = [bool(o["success"]) for o in rollout_outcomes(paths[key])]
+        batches = 1
+        while (stop := batch_stop(outcomes.count(False), outcomes.count(True), profile.test_cap)) is None:
+            more = replace(config, seed=config.seed + len(outcomes), n=min(config.n, profile.test_cap - len(outcomes)))
+            more_key = f"{key}#{batches}"
+            configs[more_key], paths[more_key] = more, collect(policy, more, workers=workers)
+            outcomes += [bool(o["success"]) for o in rollout_outcomes(paths[more_key])]
+            batches += 1
+        grown[config.condition] = ConditionRollouts(config.condition, config.seed, batches, outcomes.count(False),
+                                                    outcomes.count(True), stop)
+    return configs, paths, grown, skipped
+
+
 def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
                  include_test: bool = True, policy_seed: int = 0) -> RolloutSets:
     """The train, calib and (unless include_test=False: the restart and timing protocols need only
     a fitted, calibrated detector) test sets of (task, modality) for the cell's policy `policy_seed`,
-    collected or found in the cache (`rollout_plan`)."""
+    collected or found in the cache (`collect_plan`)."""
     policy = policy_for(task, modality, profile, workers, policy_seed)
-    configs, skipped = rollout_plan(task, modality, profile, include_test)
+    configs, paths, test_sets, skipped = collect_plan(policy, task, modality, profile, workers, include_test)
     files, loaded = {}, {}
     for key, config in configs.items():
-        loaded[key], files[key] = collect_condition(policy, config, workers)
+        loaded[key] = load_rollouts(paths[key], with_frames=config.record_frames)
+        files[key] = cache.file_hash(paths[key])
     test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
     files["policy"] = cache.file_hash(policy)
     from fgbench.bundle import bundle_of
     from fgbench.pipeline import demos_source
 
     return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped,
-                       policy_seed=policy_seed, demos_source=demos_source(policy), bundle=bundle_of(policy))
+                       policy_seed=policy_seed, demos_source=demos_source(policy), bundle=bundle_of(policy),
+                       test_sets=test_sets)
 
 
 # -- fitting, calibrating, and the fitted-detector store ----------------------------------------

@@ -25,11 +25,11 @@ from fgbench.parallel import one_torch_thread, run_parallel
 from fgbench.profile import Profile
 from fgbench.protocols import common
 from fgbench.protocols.base import Job, Protocol, register_protocol
-from fgbench.protocols.common import (ERROR_METRIC, RolloutSets, calibrated_detector, check_streaming,
-                                      checked_scores, collect_sets, fit_version, not_run_reason, scores_path)
+from fgbench.protocols.common import (ERROR_METRIC, MIN_CLASS_COUNT, RolloutSets, calibrated_detector,
+                                      check_streaming, checked_scores, collect_sets, fit_version, not_run_reason,
+                                      scores_path)
 from fgbench.tables import Cell, detector_kind, fmt, labelled, mean_std, policy_count, table
 
-MIN_CLASS_COUNT = 20
 PREFIX_QUANTILES = (0.25, 0.5, 0.75)
 LATENCY_STEPS = 100
 RESULT_KEY = ["task", "modality", "policy_seed", "detector", "seed", "pool", "metric"]
@@ -112,6 +112,8 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     labels_all = np.array([0 if r.success else 1 for r in sets.test])
     rows = [{**base, "pool": f"{c}_within", "metric": "condition_skipped", "value": float("nan"), "reason": why}
             for c, why in sets.skipped.items()]
+    rows += [{**base, "pool": f"{c}_within", "metric": "test_rollouts", "value": float(record.rollouts),
+              "reason": record.describe()} for c, record in sets.test_sets.items()]
     rows += [
         {**base, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason},
         {**base, "pool": "all", "metric": "band_width", "value": band.width, "reason": band.reason},
@@ -400,6 +402,7 @@ def _detection_cell(task: str, modality: str, cell: Cell, paper: dict) -> list[s
     out += table(header, rows) + [""]
     out += _alarm_rule_table(cell, keys)
     out += _condition_table(cell, keys)
+    out += _test_set_lines(cell)
     skipped = cell.df[cell.df.metric == "condition_skipped"].drop_duplicates("pool")
     if not skipped.empty:
         out += ["Conditions without test rollouts here:", ""]
@@ -429,6 +432,21 @@ def _alarm_rule_table(cell: Cell, keys: list[str]) -> list[str]:
             "conformal band: mean and shape from 30 % of those successes, width from the rest). First alarm = "
             "mean first-alarm step over detected failures, as a fraction of the episode.", "",
             *table(["detector", "which alarm rule", "TPR", "TNR", "bal. acc", "first alarm (frac.)"], rows), ""]
+
+
+def _test_set_lines(cell: Cell) -> list[str]:
+    """How each condition's test rollouts were drawn (the `test_rollouts` rows): seeds, batches,
+    counts and why no further batch was rolled out, per policy of the cell."""
+    df = cell.df[cell.df.metric == "test_rollouts"]
+    if df.empty:
+        return []
+    lines = [f"Test rollouts per condition (with the profile's test_cap, seeded batches until both classes "
+             f"reach {MIN_CLASS_COUNT}, the cap, or the outcomes so far say the cap cannot get there):", ""]
+    several = df.policy_seed.nunique() > 1
+    for (policy, pool), rows in df.groupby(["policy_seed", "pool"], sort=True):
+        who = f" (policy {policy})" if several else ""
+        lines.append(f"- {pool.removesuffix('_within')}{who}: {rows.reason.iloc[0]}")
+    return lines + [""]
 
 
 def _condition_table(cell: Cell, keys: list[str]) -> list[str]:
