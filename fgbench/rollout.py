@@ -172,8 +172,9 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
                                "bundle was made with another profile or policy; run without --bundle to collect them")
         phash = cache.file_hash(policy_path)
         jobs = [(str(policy_path), phash, config, config.seed + i) for i in range(config.n)]
+        seeds = f"seeds {config.seed}-{config.seed + config.n - 1}"
         episodes = run_parallel(run_policy_episode, jobs, workers=workers,
-                                description=f"rollouts {config.task}/{config.modality}/{config.condition}",
+                                description=f"rollouts {config.task}/{config.modality}/{config.condition} {seeds}",
                                 rate=lambda ep: f"{len(ep) / ep.attrs['seconds']:.0f} steps/s")
         # wall-clock seconds go in the entry's record, not the file: the same rollouts are the same bytes
         seconds = [round(float(ep.attrs.pop("seconds")), 4) for ep in episodes]

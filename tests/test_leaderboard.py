@@ -199,3 +199,26 @@ def test_oracles_get_their_own_table_and_are_never_bold(tmp_path):
     assert "safe_mlp" not in overview and "| safe_mlp *(oracle)* | 0.990" in oracles
     assert "**0.700**" in text and "**0.990" not in text  # the success-only method keeps the bold
     assert "| safe_mlp *(oracle)* | 0.990" in text.split("### lift / low_dim")[1]
+
+
+def test_overview_sets_within_condition_auroc_beside_pooled_with_what_is_behind_it(tmp_path):
+    """Within = the mean over the cell's scored within pools only (20 of each class); the line under
+    the table names those pools and their counts, and the test sets' seeds and stop reasons follow
+    the cell's per-source table."""
+    def within(detector, auroc, pool, n_fail, n_success):
+        return {"task": "lift", "modality": "low_dim", "profile": "t", "detector": detector, "seed": 0,
+                "detector_config": "{}", "pool": pool, "metric": "auroc", "value": auroc, "reason": "",
+                "n_fail": n_fail, "n_success": n_success, "insufficient": min(n_fail, n_success) < 20, **PROV}
+
+    rows = _rows("failguard", 0, 0.70) + _rows("knn", 0, 0.60)
+    rows += [within("failguard", 0.80, "a_within", 20, 25), within("knn", 0.90, "a_within", 20, 25),
+             within("failguard", 0.60, "b_within", 22, 30), within("knn", 0.60, "b_within", 22, 30),
+             within("failguard", 0.99, "c_within", 3, 40), within("knn", 0.10, "c_within", 3, 40)]  # insufficient
+    rows.append({**rows[-1], "metric": "test_rollouts", "value": 43.0, "n_fail": np.nan, "n_success": np.nan,
+                 "insufficient": np.nan, "reason": "seeds 30000-30042 (2 batches): 3 failures, 40 successes; why"})
+    _write(tmp_path, rows)
+    text = lb.build(tmp_path, "t")
+    assert "| failguard | **0.700** (paper 1.000) | 0.700 |" in text  # within (0.80 + 0.60) / 2, not c's 0.99
+    assert "| knn | 0.600 | **0.750** |" in text
+    assert "- lift / low_dim: 1 policy; pooled 70 test rollouts (30 failures); within: a (20 / 25), b (22 / 30)" in text
+    assert "- c: seeds 30000-30042 (2 batches): 3 failures, 40 successes; why" in text

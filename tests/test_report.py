@@ -105,7 +105,7 @@ def test_report_draws_every_figure_from_the_cache(report):
     for name in FIGURES:
         assert f'src="{name}"' in page
     assert "Not drawn" not in page
-    assert "<table>" in page and "Overview: pooled test-set AUROC" in page  # the leaderboard's tables
+    assert "<table>" in page and "Overview: test-set AUROC, pooled" in page  # the leaderboard's tables
     assert "mahalanobis" in page and "episode_length" in page
     assert "anomalyclip" in page and "did not run" in page  # its not-run reason is shown, not a curve
 

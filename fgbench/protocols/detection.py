@@ -334,31 +334,63 @@ def _detection_section(df, ref: dict) -> list[str]:
     return out
 
 
+def _scored_within_pools(cell: Cell) -> list[str]:
+    """The cell's within-condition pools with at least MIN_CLASS_COUNT of each class."""
+    return sorted(p for p in dict.fromkeys(cell.df.pool) if p.endswith("_within") and not cell.insufficient(p))
+
+
+def _within_stat(cell: Cell, key: str, pools: list[str]) -> float:
+    """`key`'s AUROC averaged over `pools` (each pool's mean over seeds and policies)."""
+    values = [cell.stat(key, p, "auroc")[0] for p in pools]
+    values = [v for v in values if not math.isnan(v)]
+    return float(np.mean(values)) if values and len(values) == len(pools) else math.nan
+
+
 def _overview(df, cells: list, ref: dict) -> list[str]:
-    """Pooled AUROC of every detector in every cell, the paper's value in brackets; oracles (which
-    train on failures too) in a table of their own."""
+    """Per cell, every detector's pooled AUROC (the paper's value in brackets) beside its mean
+    AUROC over the cell's scored within-condition pools, with the policies and rollouts behind
+    them; oracles (which train on failures too) in a table of their own."""
     detectors = list(dict.fromkeys(df[~df.metric.isin(["not_run", "error"])].detector))
-    header = ["detector"] + [f"{t} / {m}" for t, m in cells]
+    header = ["detector"] + [f"{t} / {m} {what}" for t, m in cells for what in ("pooled", "within")]
+    by_cell = {(t, m): Cell(df[(df.task == t) & (df.modality == m)]) for t, m in cells}
+    within_pools = {c: _scored_within_pools(cell) for c, cell in by_cell.items()}
+    best_within = {c: max(((_within_stat(cell, k, within_pools[c]), k) for k in cell.keys() if cell.is_ranked(k)
+                           and not math.isnan(_within_stat(cell, k, within_pools[c]))), default=(math.nan, None))[1]
+                   for c, cell in by_cell.items()}
     rows, oracle_rows = [], []
     for d in detectors:
         row = [labelled(d, df)]
         for t, m in cells:
-            cell = Cell(df[(df.task == t) & (df.modality == m)])
+            cell = by_cell[(t, m)]
             paper = ref.get("detection", {}).get(m, {}).get(t, {}).get(d, {}).get("auroc")
             text = cell.text(d, "pooled", "auroc")
             if text != "–" and cell.best(cell.keys(), "pooled", "auroc") == d and not cell.insufficient("pooled"):
                 text = f"**{text}**"
             if paper is not None:
                 text += f" (paper {paper:.3f})"
-            row.append(text)
+            within = fmt(_within_stat(cell, d, within_pools[(t, m)])) if within_pools[(t, m)] else "–"
+            row += [text, f"**{within}**" if best_within[(t, m)] == d and within != "–" else within]
         (oracle_rows if detector_kind(d, df) == "oracle" else rows).append(row)
     spread = ("mean ± std over detector seeds" if policy_count(df) == 1 else
               "mean ± std over policies, each policy's mean over detector seeds, and in brackets the std over "
               "detector seeds within a policy, where a cell has several policies")
-    out = [f"### Overview: pooled test-set AUROC ({spread}; paper's value in brackets)", "",
-           *table(header, rows), ""]
+    behind = []
+    for (t, m), cell in by_cell.items():
+        pooled = cell.counts("pooled")
+        pools = within_pools[(t, m)]
+        counts = [cell.counts(p) for p in pools]
+        within = (", ".join(f"{p.removesuffix('_within')} ({f} / {s})" for p, (f, s, _) in zip(pools, counts))
+                  if pools else f"none has {MIN_CLASS_COUNT} of each class yet")
+        behind.append(f"- {t} / {m}: {cell.policies} polic{'y' if cell.policies == 1 else 'ies'}; pooled "
+                      + (f"{pooled[0] + pooled[1]} test rollouts ({pooled[0]} failures)" if pooled else "no rollouts")
+                      + f"; within: {within}")
+    out = [f"### Overview: test-set AUROC, pooled ({spread}; paper's value in brackets) and within condition "
+           f"(the mean over the cell's within-condition pools with at least {MIN_CLASS_COUNT} failures and "
+           f"{MIN_CLASS_COUNT} successes: failure prediction among rollouts of the same condition)", "",
+           *table(header, rows), "", "Behind each number (failures / successes per within pool, summed over "
+           "policies):", "", *behind, ""]
     if oracle_rows:
-        out += ["### Oracles: pooled test-set AUROC of detectors trained on the policy's real failures too",
+        out += ["### Oracles: test-set AUROC of detectors trained on the policy's real failures too",
                 "", "They learn from failures of the training rollouts, which a success-only method never sees, so "
                 "they are never ranked against the table above; they show what failure data buys.", "",
                 *table(header, oracle_rows), ""]
