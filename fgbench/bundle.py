@@ -137,9 +137,9 @@ def _write(path: Path, manifest: dict, index: dict) -> None:
 
 def _write_index(group, rollout_path: Path) -> None:
     """Per-rollout outcomes of a rollout file, as arrays a reader sees without unpacking it."""
-    from fgbench.data import rollout_outcomes
+    from fgbench.hdf5io import read_episode_attrs
 
-    rows = rollout_outcomes(rollout_path)
+    rows = read_episode_attrs(rollout_path)
     for name in ("seed", "success", "first_success_step", "disturbance_start"):
         group.create_dataset(name, data=np.array([r.get(name, -1) for r in rows]))
     group.create_dataset("length", data=np.array([int(r["num_samples"]) for r in rows]))

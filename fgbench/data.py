@@ -106,14 +106,3 @@ def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:
             meta={k: v for k, v in ep.attrs.items() if k not in ("num_samples", "first_success_step", *Rollout.TYPED)},
         ))
     return out
-
-
-def rollout_outcomes(path: str | Path) -> list[dict]:
-    """Each rollout's attributes in a rollout file (seed, success, first_success_step, ...), in
-    rollout order, without reading its arrays: what deciding on more rollouts or indexing a bundle
-    needs."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        names = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[1]))
-        return [dict(f["data"][name].attrs) for name in names]

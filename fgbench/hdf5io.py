@@ -201,6 +201,13 @@ def read_env_args(path: str | os.PathLike) -> dict:
         return json.loads(f["data"].attrs["env_args"])
 
 
+def read_episode_attrs(path: str | os.PathLike) -> list[dict]:
+    """Each episode's attributes (a rollout's seed, success, first_success_step, ...), in episode
+    order, without reading its arrays: what deciding on more rollouts or indexing a bundle needs."""
+    with h5py.File(path, "r") as f:
+        return [dict(f["data"][name].attrs) for name in sorted(f["data"].keys(), key=_demo_key)]
+
+
 def read_dataset(path: str | os.PathLike, obs_keys: list[str] | None = None, filter_key: str | None = None,
                  extra_keys: tuple[str, ...] = (), with_next_obs: bool = False) -> list[Episode]:
     """Load episodes (validated first), optionally only some obs keys and one mask filter."""

@@ -30,7 +30,8 @@ from types import ModuleType
 import numpy as np
 
 from fgbench import cache, metrics as M
-from fgbench.data import IN_DOMAIN, Rollout, load_rollouts, rollout_outcomes
+from fgbench.data import IN_DOMAIN, Rollout, load_rollouts
+from fgbench.hdf5io import read_episode_attrs
 from fgbench.detector import Detector, get_detector
 from fgbench.errors import FgbenchError
 from fgbench.parallel import one_torch_thread
@@ -196,13 +197,13 @@ def collect_plan(policy: str | Path, task: str, modality: str, profile: Profile,
         configs[key], paths[key] = config, collect(policy, config, workers=workers)
         if not key.startswith("test/"):
             continue
-        outcomes = [bool(o["success"]) for o in rollout_outcomes(paths[key])]
+        outcomes = [bool(o["success"]) for o in read_episode_attrs(paths[key])]
         batches = 1
         while (stop := batch_stop(outcomes.count(False), outcomes.count(True), profile.test_cap)) is None:
             more = replace(config, seed=config.seed + len(outcomes), n=min(config.n, profile.test_cap - len(outcomes)))
             more_key = f"{key}#{batches}"
             configs[more_key], paths[more_key] = more, collect(policy, more, workers=workers)
-            outcomes += [bool(o["success"]) for o in rollout_outcomes(paths[more_key])]
+            outcomes += [bool(o["success"]) for o in read_episode_attrs(paths[more_key])]
             batches += 1
         grown[config.condition] = ConditionRollouts(config.condition, config.seed, batches, outcomes.count(False),
                                                     outcomes.count(True), stop)
