@@ -218,13 +218,14 @@ def test_batch_stop_grows_a_test_set_only_while_the_floor_is_within_the_cap():
 def test_adaptive_test_sets_grow_in_contiguous_seeded_batches_and_say_why_they_stopped(monkeypatch):
     """With a test_cap, each condition gets more seeded batches exactly while batch_stop says so; the
     first batch is the fixed-size set's (same cache entry), the seeds run on without a gap, a second
-    call collects nothing, and detection rows record each condition's seeds, counts and stop."""
+    call collects nothing; the pooled pool keeps each condition's first batch, its within pool every
+    batch, and detection rows record each condition's seeds, counts and stop."""
     from fgbench import cache
     from fgbench.profile import PROFILES
     from fgbench.protocols import common
     from fgbench.protocols.detection import evaluate
 
-    monkeypatch.setattr(common, "MIN_CLASS_COUNT", 2)  # a floor smoke-sized sets can reach
+    monkeypatch.setattr(common, "MIN_CLASS_COUNT", 3)  # with batches of 4, any mixed first batch grows
     fixed = PROFILES.get("smoke").with_overrides(policy_seeds=1)
     adaptive = fixed.with_overrides(test_cap=8)
     sets = common.collect_sets("lift", "low_dim", adaptive, workers=2)
@@ -247,7 +248,13 @@ def test_adaptive_test_sets_grow_in_contiguous_seeded_batches_and_say_why_they_s
     again = common.collect_sets("lift", "low_dim", adaptive, workers=1)
     assert again.files == sets.files and again.test_sets == sets.test_sets
     assert sorted(p.name for p in (cache.cache_root() / "rollouts").glob("*.hdf5")) == before
-    rows = [r for r in evaluate("episode_length", 0, sets, adaptive, "lift", "low_dim") if r["metric"] == "test_rollouts"]
+    all_rows = evaluate("episode_length", 0, sets, adaptive, "lift", "low_dim")
+    pooled = next(r for r in all_rows if r["pool"] == "pooled" and r["metric"] == "auroc")
+    assert pooled["n_fail"] + pooled["n_success"] == 4 * len(sets.test_sets)  # each condition's first batch
+    grown = next(c for c, t in sets.test_sets.items() if t.batches > 1)
+    within = next(r for r in all_rows if r["pool"] == f"{grown}_within" and r["metric"] == "auroc")
+    assert within["n_fail"] + within["n_success"] == sets.test_sets[grown].rollouts  # every batch
+    rows = [r for r in all_rows if r["metric"] == "test_rollouts"]
     assert {r["pool"]: r["value"] for r in rows} == {f"{c}_within": float(t.rollouts) for c, t in sets.test_sets.items()}
     assert all(r["reason"] == sets.test_sets[r["pool"].removesuffix("_within")].describe() for r in rows)
 

@@ -83,6 +83,7 @@ class RolloutSets:
     demos_source: str = COLUMN_DEFAULTS["demos_source"]  # what the policy learnt from (fgbench.pipeline)
     bundle: str = COLUMN_DEFAULTS["bundle"]  # the imported bundle the policy came from (manifest sha256), if any
     test_sets: dict[str, ConditionRollouts] = field(default_factory=dict)  # condition -> how its rollouts came to be
+    first_batch: list[bool] = field(default_factory=list)  # per test rollout: in its condition's first batch (empty: all)
 
     @property
     def conditions(self) -> list[str]:
@@ -222,13 +223,14 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
         loaded[key] = load_rollouts(paths[key], with_frames=config.record_frames)
         files[key] = cache.file_hash(paths[key])
     test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
+    first_batch = [k.count("#") == 0 for k, rs in loaded.items() if k.startswith("test/") for r in rs]
     files["policy"] = cache.file_hash(policy)
     from fgbench.bundle import bundle_of
     from fgbench.pipeline import demos_source
 
     return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped,
                        policy_seed=policy_seed, demos_source=demos_source(policy), bundle=bundle_of(policy),
-                       test_sets=test_sets)
+                       test_sets=test_sets, first_batch=first_batch)
 
 
 # -- fitting, calibrating, and the fitted-detector store ----------------------------------------

@@ -35,11 +35,14 @@ LATENCY_STEPS = 100
 RESULT_KEY = ["task", "modality", "policy_seed", "detector", "seed", "pool", "metric"]
 
 
-def _pools(test: list[Rollout]) -> dict[str, np.ndarray]:
-    """Pool name -> indices into `test`."""
+def _pools(test: list[Rollout], first_batch: list[bool] | None = None) -> dict[str, np.ndarray]:
+    """Pool name -> indices into `test`. `pooled` holds each condition's first batch only
+    (`first_batch`; None: every rollout is), so every condition weighs the same in it however many
+    batches its within pool needed; the per-condition pools hold every batch."""
     cond = np.array([r.condition for r in test])
     fail = np.array([not r.success for r in test])
-    pools = {"pooled": np.arange(len(test))}
+    first = np.ones(len(test), dtype=bool) if first_batch is None else np.asarray(first_batch, dtype=bool)
+    pools = {"pooled": np.flatnonzero(first)}
     for c in dict.fromkeys(cond):
         if c != IN_DOMAIN:
             pools[f"{c}_vs_in_domain"] = np.flatnonzero((cond == c) & fail | (cond == IN_DOMAIN) & ~fail)
@@ -130,7 +133,7 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     if np.isfinite(tau.value) and ood_ok:
         rate = float(np.mean([M.trajectory_scores([test_scores[i]])[0] > tau.value for i in ood_ok]))
         rows.append({**base, "pool": "pooled", "metric": "ood_success_false_alarm_rate", "value": rate, "reason": ""})
-    for pool, idx in _pools(sets.test).items():
+    for pool, idx in _pools(sets.test, sets.first_batch or None).items():
         labels = labels_all[idx]
         n_fail, n_success = int(labels.sum()), int(len(labels) - labels.sum())
         counts = {"n_fail": n_fail, "n_success": n_success,
