@@ -31,7 +31,6 @@ import numpy as np
 
 from fgbench import cache, metrics as M
 from fgbench.data import IN_DOMAIN, Rollout, load_rollouts
-from fgbench.hdf5io import read_episode_attrs
 from fgbench.detector import Detector, get_detector
 from fgbench.errors import FgbenchError
 from fgbench.parallel import one_torch_thread
@@ -190,6 +189,7 @@ def collect_plan(policy: str | Path, task: str, modality: str, profile: Profile,
     test_cap): {key: CollectConfig}, {key: file}, {condition: ConditionRollouts}, {condition: why
     skipped}. A condition's batch k > 0 has the key "test/<condition>#k" and the seeds after batch
     k-1's; the outcomes decide, so every run (and a bundle's import) grows the same batches."""
+    from fgbench.hdf5io import read_episode_attrs  # h5py: not imported by readers of results
     from fgbench.rollout import collect
 
     planned, skipped = rollout_plan(task, modality, profile, include_test)
