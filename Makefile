@@ -3,7 +3,7 @@
 VENV := .venv
 STAMP := $(VENV)/.fgbench-installed
 
-.PHONY: setup run test bench
+.PHONY: setup run quick test bench
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml scripts/setup.sh
@@ -11,6 +11,10 @@ $(STAMP): pyproject.toml scripts/setup.sh
 
 run: $(STAMP)
 	$(VENV)/bin/fgbench run --all
+
+# A first look (fgbench/profiles/quick.toml): two cells at the default profile's sizes.
+quick: $(STAMP)
+	$(VENV)/bin/fgbench run --all --profile quick
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest
