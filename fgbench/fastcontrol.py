@@ -3,11 +3,14 @@
 robosuite runs its whole Python controller path (`Robot.control` -> composite controller ->
 `OSC.run_controller`) on every physics substep of a control step, recomputing each site
 Jacobian several times per substep, so the physics is a small part of an `env.step`. `FastStep`
-keeps robosuite for everything that happens once per control step: the policy substep (where each
-controller sets its goal from the action), the observables, reward and success. It computes the
-torques of the other substeps itself, with robosuite's formulas: one `mj_jacSite` per arm and one
-`mj_fullM`, then the operational-space law in one numba function (`_osc_torques`). The trajectories
-are robosuite's (tests/test_fastcontrol.py: torques to 1e-8, joint positions after 50 steps to 1e-6).
+keeps robosuite for the model, the observables, reward and success, and for the goal arithmetic of
+the policy substep (each arm's `compute_goal_pos` / `compute_goal_ori`, the gripper's
+`format_action` and `scale_action`). It computes every substep's torques itself, with robosuite's
+formulas: one `mj_jacSite` per arm and one `mj_fullM`, then the operational-space law in one numba
+function (`_osc_torques`); on the policy substep it also keeps the robots' per-policy-step records
+(`recent_qpos`, `recent_ee_pose`, ...) as `Robot.control` does. The trajectories are robosuite's
+(tests/test_fastcontrol.py: torques to 1e-8, joint positions after 50 steps to 1e-6, the goals and
+records of the policy substep against `Robot.control`'s).
 
 `unsupported_reason(env)` says why an environment must take robosuite's own step instead (another
 controller, an interpolator, a mobile base, full physics); `TaskEnv` then falls back with a notice.
@@ -29,14 +32,19 @@ def unsupported_reason(env) -> str | None:
     from robosuite.controllers.composite.composite_controller import CompositeController
     from robosuite.controllers.parts.arm.osc import OperationalSpaceController
     from robosuite.controllers.parts.gripper.simple_grip import SimpleGripController
+    from robosuite.environments.robot_env import RobotEnv
     from robosuite.robots.fixed_base_robot import FixedBaseRobot
 
+    if type(env)._pre_action is not RobotEnv._pre_action:
+        return f"{type(env).__name__} overrides _pre_action (the fast step splits the action as RobotEnv does)"
     if not env.lite_physics:
         return "lite_physics is off (robosuite then runs sim.forward() and a full step per substep)"
     for robot in env.robots:
         name = f"robot {robot.idn} ({robot.name})"
         if not isinstance(robot, FixedBaseRobot):
             return f"{name} is a {type(robot).__name__}, not a fixed-base robot"
+        if type(robot).control is not FixedBaseRobot.control:
+            return f"{name} overrides control (the fast step does what FixedBaseRobot.control does)"
         if type(robot.composite_controller) is not CompositeController:
             return f"{name} uses the {type(robot.composite_controller).__name__} composite controller, not BASIC's"
         for part, controller in robot.part_controllers.items():
@@ -73,10 +81,21 @@ class _Arm:
     jacr: np.ndarray
 
 
+@dataclass
+class _Robot:
+    """One robot's share of the action and what its policy substep needs (`_policy_substep`)."""
+    robot: object
+    action_slice: slice  # this robot's part of the env's action
+    # (part name, controller, slice of the robot's action, its `_Arm` if an arm, else "gripper" or "other")
+    parts: list
+    arms: list  # the robot's `_Arm`s, in robot.arms order
+    grippers: list  # (controller, ctrl indices, ctrl low, ctrl high) of each enabled gripper
+
+
 class FastStep:
-    """`env.step(action)` of a robosuite environment that `unsupported_reason` accepts, with the
-    substeps after the policy substep computed by `_osc_torques`. Handles are taken again after
-    each reset (a hard one rebuilds the sim, every one the controllers)."""
+    """`env.step(action)` of a robosuite environment that `unsupported_reason` accepts, every
+    substep's torques computed by `_osc_torques`. Handles are taken again after each reset (a hard
+    one rebuilds the sim, every one the controllers)."""
 
     def __init__(self, env):
         self.env = env
@@ -94,7 +113,10 @@ class FastStep:
         sim = env.sim
         m = sim.model._model
         self._arms = []
+        self._robots = []
+        start = 0
         for robot in env.robots:
+            first_arm = len(self._arms)
             for arm in robot.arms:
                 c = robot.part_controllers[arm]
                 actuators = np.asarray(robot._ref_actuators_indexes_dict[arm], dtype=np.int64)
@@ -105,9 +127,28 @@ class FastStep:
                     ctrl_high=m.actuator_ctrlrange[actuators, 1].copy(),
                     jacp=np.zeros((3, m.nv)), jacr=np.zeros((3, m.nv))))
                 self._check_fixed_base(sim, c)
+            self._robots.append(self._bind_robot(robot, slice(start, start + robot.action_dim), self._arms[first_arm:]))
+            start += robot.action_dim
+        self._action_dim = start
         self._mass = np.zeros((m.nv, m.nv))
         self._substeps = int(env.control_timestep / env.model_timestep)
         self._bound_to = self._binding()
+
+    @staticmethod
+    def _bind_robot(robot, action_slice: slice, arms: list) -> "_Robot":
+        cc = robot.composite_controller
+        m = robot.sim.model._model
+        parts, grippers = [], []
+        for part, controller in cc.part_controllers.items():  # set_goal's order
+            begin, end = cc._action_split_indexes[part]
+            kind = (arms[robot.arms.index(part)] if part in robot.arms
+                    else "gripper" if part in cc.grippers else "other")
+            parts.append((part, controller, slice(begin, end), kind))
+            if kind == "gripper" and robot._enabled_parts.get(part, False):
+                actuators = np.asarray(robot._ref_actuators_indexes_dict[part], dtype=np.int64)
+                grippers.append((controller, actuators, m.actuator_ctrlrange[actuators, 0].copy(),
+                                 m.actuator_ctrlrange[actuators, 1].copy()))
+        return _Robot(robot=robot, action_slice=action_slice, parts=parts, arms=arms, grippers=grippers)
 
     @staticmethod
     def _check_fixed_base(sim, controller) -> None:
@@ -132,9 +173,8 @@ class FastStep:
         env.timestep += 1
         sim = env.sim
         m, d = sim.model._model, sim.data._data
-        # the policy substep: robosuite's own path, which sets every controller's goal from the action
         sim.step1()
-        env._pre_action(action, policy_step=True)
+        self._policy_substep(action)
         sim.step2()
         env._update_observables()
         goals = [_world_goal(arm.controller) for arm in self._arms]
@@ -153,6 +193,97 @@ class FastStep:
         env.cur_time += env.control_timestep
         reward, done, info = env._post_action(action)
         return env._get_observations(), reward, done, info
+
+    def _policy_substep(self, action: np.ndarray) -> None:
+        """robosuite's `env._pre_action(action, policy_step=True)`, after `mj_step1`. The first one
+        after a reset is robosuite's own: its controllers then act on the state they read at the
+        reset (`update(force=True)` leaves `new_update` off until a controller has run), which
+        differs from the current one if anything moved the robot in between."""
+        if len(action) != self._action_dim:
+            raise ValueError(f"environment got invalid action dimension -- expected {self._action_dim}, "
+                             f"got {len(action)}")
+        if not all(arm.controller.new_update for arm in self._arms):
+            self.env._pre_action(action, policy_step=True)
+            return
+        mujoco.mj_fullM(self.env.sim.model._model, self._mass, self.env.sim.data._data.qM)
+        for robot in self._robots:
+            self._control(robot, action[robot.action_slice])
+
+    def _control(self, r: _Robot, action: np.ndarray) -> None:
+        """`Robot.control(action, policy_step=True)` for a robot `unsupported_reason` accepts: each
+        controller's goal from the action (robosuite's own goal functions on the current pose), this
+        substep's torques and gripper commands into `ctrl`, then the robot's per-policy-step
+        records. It leaves out what nothing reads: the controllers' own copies of the Jacobians,
+        mass matrix and torques, which the fast substeps leave stale as well."""
+        robot = r.robot
+        sim = self.env.sim
+        m, d = sim.model._model, sim.data._data
+        robot.composite_controller.update_state()  # each arm's base pose
+        for part, controller, part_slice, kind in r.parts:
+            a = action[part_slice]
+            if isinstance(kind, _Arm):
+                self._set_arm_goal(kind, controller, a)
+            elif kind == "gripper":
+                a = robot.composite_controller.grippers[part].format_action(a)
+                controller.goal_qvel = controller.scale_action(a) if controller.use_action_scaling else a
+            else:
+                controller.set_goal(a)
+        for arm in r.arms:
+            c = arm.controller
+            goal_pos, goal_ori = _world_goal(c)
+            _osc_torques(arm.jacp, arm.jacr, arm.dofs, arm.qpos_index, self._mass, d.qpos, d.qvel, d.qfrc_bias,
+                         d.site_xpos[arm.site], d.site_xmat[arm.site], goal_pos, goal_ori, c.kp, c.kd,
+                         c.initial_joint, c.uncoupling, NULLSPACE_KP, arm.actuators, arm.ctrl_low, arm.ctrl_high,
+                         d.ctrl)
+        for controller, actuators, low, high in r.grippers:
+            controller.vels = np.array(controller.goal_qvel)
+            if controller.use_action_scaling:  # SimpleGripController.run_controller's mapping onto ctrlrange
+                bias = 0.5 * (controller.actuator_max + controller.actuator_min)
+                weight = 0.5 * (controller.actuator_max - controller.actuator_min)
+                controller.vels = bias + weight * controller.vels
+            d.ctrl[actuators] = np.clip(controller.vels, low, high)
+        self._record(r, action)
+
+    @staticmethod
+    def _set_arm_goal(arm: "_Arm", c, action: np.ndarray) -> None:
+        """OperationalSpaceController.set_goal (fixed impedance, delta input) on the current state:
+        its reference pose and velocity refreshed, then robosuite's own goal functions."""
+        sim = c.sim
+        m, d = sim.model._model, sim.data._data
+        mujoco.mj_jacSite(m, d, arm.jacp, arm.jacr, arm.site)
+        c.ref_pos[:] = d.site_xpos[arm.site]
+        c.ref_ori_mat[:, :] = d.site_xmat[arm.site].reshape(3, 3)
+        c.ref_pos_vel[:] = np.dot(arm.jacp, d.qvel)  # robosuite's get_site_xvelp / xvelr
+        c.ref_ori_vel[:] = np.dot(arm.jacr, d.qvel)
+        c.joint_pos = np.array(d.qpos[arm.qpos_index])
+        c.joint_vel = np.array(d.qvel[arm.dofs])
+        scaled = c.scale_action(action)
+        c.goal_pos = c.compute_goal_pos(scaled[0:3])
+        c.goal_ori = c.compute_goal_ori(scaled[3:6] if c.use_ori else np.zeros(3))
+
+    @staticmethod
+    def _record(r: _Robot, action: np.ndarray) -> None:
+        """The per-policy-step records `Robot.control` keeps (robosuite reads them only for some
+        tasks' rewards, e.g. Wipe's energy terms); the same values, computed the same way."""
+        from robosuite.utils.transform_utils import mat2quat
+
+        robot = r.robot
+        robot.recent_qpos.push(robot._joint_positions)
+        robot.recent_actions.push(action)
+        robot.recent_torques.push(robot.torques)
+        forces, torques = robot.ee_force, robot.ee_torque
+        for name, arm in zip(robot.arms, r.arms):
+            c = arm.controller
+            robot.recent_ee_forcetorques[name].push(np.concatenate((forces[name], torques[name])))
+            robot.recent_ee_pose[name].push(np.concatenate((c.ref_pos, mat2quat(c.ref_ori_mat))))
+            velocity = np.concatenate((c.ref_pos_vel, c.ref_ori_vel))
+            robot.recent_ee_vel[name].push(velocity)
+            robot.recent_ee_vel_buffer[name].push(velocity)
+            # the acceleration estimate: a 10-sample moving average of the velocity's differences
+            diffs = np.vstack([robot.recent_ee_acc[name].current,
+                               robot.control_freq * np.diff(robot.recent_ee_vel_buffer[name].buf, axis=0)])
+            box = np.ones(10) / 10.0
+            robot.recent_ee_acc[name].push(np.array([np.convolve(col, box, mode="valid")[0] for col in diffs.T]))
 
 
 def _world_goal(controller) -> tuple[np.ndarray, np.ndarray]:

@@ -60,6 +60,77 @@ def test_torques_equal_robosuite_controller_on_random_states_and_goals(task):
     env.close()
 
 
+POLICY_STEPS = 200
+
+
+def _random_arm_state(env, rng) -> tuple[np.ndarray, np.ndarray]:
+    """qpos and qvel with every arm's joints uniform within their limits and velocities N(0, 0.5)."""
+    m, d = env.sim.model._model, env.sim.data._data
+    qpos, qvel = d.qpos.copy(), d.qvel.copy()
+    for robot, c in _arms(env):
+        joints = [j for j in range(m.njnt) if m.jnt_qposadr[j] in c.qpos_index]
+        qpos[c.qpos_index] = rng.uniform(*m.jnt_range[joints].T)
+        qvel[c.qvel_index] = rng.normal(0.0, 0.5, len(c.qvel_index))
+    return qpos, qvel
+
+
+def _records(robot) -> dict:
+    """What Robot.control(policy_step=True) leaves behind besides ctrl: the robot's per-policy-step
+    records and each controller's goal."""
+    out = {"recent_qpos": robot.recent_qpos.current, "recent_actions": robot.recent_actions.current}
+    for arm in robot.arms:
+        for name in ("recent_ee_forcetorques", "recent_ee_pose", "recent_ee_vel", "recent_ee_acc"):
+            out[f"{name}/{arm}"] = np.stack([getattr(robot, name)[arm].current, getattr(robot, name)[arm].last])
+        out[f"recent_ee_vel_buffer/{arm}"] = robot.recent_ee_vel_buffer[arm].buf
+    for part, c in robot.part_controllers.items():
+        for name in ("goal_pos", "goal_ori", "goal_qvel", "ref_pos", "ref_ori_mat", "ref_pos_vel", "ref_ori_vel"):
+            if getattr(c, name, None) is not None:
+                out[f"{part}.{name}"] = getattr(c, name)
+    for part, gripper in robot.gripper.items():
+        out[f"{part}.current_action"] = gripper.current_action
+    return {k: np.array(v, dtype=np.float64) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_policy_substep_equals_robot_control(task):
+    """The fast step's policy substep against robosuite's `_pre_action(policy_step=True)` on
+    random arm states and actions, one after the other in two copies of the env: the same ctrl
+    (1e-8), goals, gripper commands and per-policy-step records (1e-12). (The first one after a
+    reset is robosuite's own, see FastStep._policy_substep.)"""
+    reference, fast_env = TaskEnv(EnvConfig(task, sim="reference")), TaskEnv(EnvConfig(task, sim="reference"))
+    reference.reset(0)
+    fast_env.reset(0)
+    ref, ours = reference.env, fast_env.env
+    fast = FastStep(ours)
+    fast._bind()
+    for e in (ref, ours):  # the first policy substep after a reset is robosuite's own on both
+        mujoco.mj_step1(e.sim.model._model, e.sim.data._data)
+    ref._pre_action(np.zeros(ref.action_dim), policy_step=True)
+    fast._policy_substep(np.zeros(ref.action_dim))
+    ours._pre_action = None  # from here on the fast step's own
+    rng = np.random.default_rng(3)
+    worst_ctrl, worst_record = 0.0, 0.0
+    for _ in range(POLICY_STEPS):
+        qpos, qvel = _random_arm_state(ref, rng)
+        for e in (ref, ours):
+            e.sim.data.qpos[:], e.sim.data.qvel[:] = qpos, qvel
+            mujoco.mj_step1(e.sim.model._model, e.sim.data._data)
+        action = rng.uniform(-1, 1, ref.action_dim)
+        ref._pre_action(action, policy_step=True)
+        fast._policy_substep(action)
+        worst_ctrl = max(worst_ctrl, float(np.abs(ours.sim.data.ctrl - ref.sim.data.ctrl).max()))
+        for robot_ref, robot_ours in zip(ref.robots, ours.robots):
+            expected, got = _records(robot_ref), _records(robot_ours)
+            assert expected.keys() == got.keys()
+            worst_record = max(worst_record, *(float(np.abs(got[k] - expected[k]).max()) for k in expected))
+    assert worst_ctrl < 1e-8, f"{task}: ctrl differs from robosuite's by up to {worst_ctrl:.3g}"
+    assert worst_record < 1e-12, f"{task}: goals or records differ from robosuite's by up to {worst_record:.3g}"
+    with pytest.raises(ValueError, match="invalid action dimension"):
+        fast._policy_substep(np.zeros(ref.action_dim + 1))
+    reference.close()
+    fast_env.close()
+
+
 def _clocks(env) -> dict:
     """Every observable's sampling clock: what decides on which substep its sensor is read."""
     return {name: (o._time_since_last_sample, o._sampled, o._current_delay) for name, o in env._observables.items()}
