@@ -216,8 +216,7 @@ class FastStep:
         records. It leaves out what nothing reads: the controllers' own copies of the Jacobians,
         mass matrix and torques, which the fast substeps leave stale as well."""
         robot = r.robot
-        sim = self.env.sim
-        m, d = sim.model._model, sim.data._data
+        d = self.env.sim.data._data
         robot.composite_controller.update_state()  # each arm's base pose
         for part, controller, part_slice, kind in r.parts:
             a = action[part_slice]
