@@ -35,11 +35,7 @@ def test_torques_equal_robosuite_controller_on_random_states_and_goals(task):
     rng = np.random.default_rng(1)
     worst, checked = 0.0, 0
     for _ in range(RANDOM_STATES):
-        for robot, c in _arms(e):  # every arm of the task (both of transport's) in a random state
-            joints = [m.jnt_qposadr[j] for j in range(m.njnt) if m.jnt_qposadr[j] in c.qpos_index]
-            lo, hi = m.jnt_range[[j for j in range(m.njnt) if m.jnt_qposadr[j] in joints]].T
-            d.qpos[c.qpos_index] = rng.uniform(lo, hi)
-            d.qvel[c.qvel_index] = rng.normal(0.0, 0.5, len(c.qvel_index))
+        d.qpos[:], d.qvel[:] = _random_arm_state(e, rng)  # every arm of the task (both of transport's)
         mujoco.mj_forward(m, d)
         mujoco.mj_fullM(m, fast._mass, d.qM)
         for (robot, c), arm in zip(_arms(e), fast._arms):
