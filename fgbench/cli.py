@@ -74,6 +74,19 @@ def _guard(fn, *args, **kwargs):
         raise typer.Exit(2)
 
 
+def _split_option():
+    return typer.Option("test", "--split", help="Which seeded episodes to evaluate on: test (the results) or dev "
+                                                "(seeds of its own, for choosing a detector's settings; results/"
+                                                "<profile>-dev, never a result).")
+
+
+def _profile(name: str, split: str = "test", **overrides):
+    """The named profile on `split`, with the commands' overrides (None: the profile's own)."""
+    from fgbench.profile import PROFILES
+
+    return _guard(lambda: PROFILES.get(name).with_overrides(split=split.strip().lower(), **overrides))
+
+
 # ---------------------------------------------------------------------------------------------
 list_app = typer.Typer(help="List registered tasks, detectors or profiles.", no_args_is_help=True)
 app.add_typer(list_app, name="list")
@@ -322,6 +335,7 @@ def run(
     detector: Optional[List[str]] = typer.Option(None, "--detector", "-d", help="Detector(s) (default: the profile's)."),
     all_: bool = typer.Option(False, "--all", help="Every task and modality of the profile."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    split: str = _split_option(),
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     workers: Optional[int] = typer.Option(None, help="Rollout worker processes (default: 2)."),
     force: bool = typer.Option(False, help="Re-evaluate detectors even if their results are cached."),
@@ -333,7 +347,6 @@ def run(
 ) -> None:
     """Run the detection protocol: `fgbench run --task lift --detector failguard`, or the profile's grid with
     --all, or every cell of a bundle with --bundle DIR."""
-    from fgbench.profile import PROFILES
     from fgbench.taskspec import MODALITIES
 
     if retrain:
@@ -341,7 +354,7 @@ def run(
     if bundle is not None:
         _run_bundle(bundle, task, modality, detector, seeds, workers, force, retrain)
         return
-    prof = _guard(PROFILES.get, profile)
+    prof = _profile(profile, split)
     prof.apply_sim()
     if not all_ and not task:
         err_console.print("error: give --task (one of: " + ", ".join(_task_names()) + ") or --all")
@@ -355,13 +368,13 @@ def run(
     seed_list = None if seeds is None else list(range(seeds))
     jobs = _guard(grid.plan, prof, cells, detector, seed_list, everything=all_)
     start = time.perf_counter()
-    with _run_log(prof.name):
+    with _run_log(prof.results_name):
         failed = _guard(grid.run, jobs, prof, workers=workers, force=force, log=_log, done=_show)
         if all_:
             from fgbench import leaderboard as lb
             from fgbench.results import results_dir
 
-            board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name))
+            board = _guard(lb.write, results_dir(), prof.name, lb.default_output(prof.name, prof.split), prof.split)
             _log(f"leaderboard -> {board}")
     _exit_if_errors(failed)
     if all_:
@@ -448,6 +461,7 @@ def restart(
     detector: Optional[List[str]] = typer.Option(None, "--detector", "-d",
                                                  help="Monitoring detector(s) (default: failguard)."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    split: str = _split_option(),
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     episodes: Optional[int] = typer.Option(None, help="Seeded episodes (default: 2 x the profile's test_rollouts)."),
     setting: Optional[List[str]] = typer.Option(None, "--setting", help="paper (disturbance only before the first "
@@ -460,9 +474,8 @@ def restart(
     force: bool = typer.Option(False, help="Rerun the episodes even if cached."),
 ) -> None:
     """Restart experiment: stop at an alarm, reset, retry (at most twice) -> results/<profile>/restart.csv."""
-    from fgbench.profile import PROFILES
 
-    prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
+    prof = _profile(profile, split, alpha=alpha)
     prof.apply_sim()
     options = dict(settings=setting or ["paper"], episodes=episodes, p=p_disturb, max_restarts=max_restarts)
     seed_list = range(seeds if seeds is not None else prof.detector_seeds)
@@ -474,7 +487,7 @@ def _run_one(job, profile, workers: int | None, force: bool = False) -> None:
     """One protocol job on one cell, from its own command: run it, show its summary, report errors."""
     from fgbench import grid
 
-    with _run_log(profile.name):
+    with _run_log(profile.results_name):
         failed = _guard(grid.run, [job], profile, workers=workers, force=force, log=_log, done=_show)
     _exit_if_errors(failed)
 
@@ -486,6 +499,7 @@ def timing(
     detector: Optional[List[str]] = typer.Option(None, "--detector", "-d",
                                                  help="Detector(s) (default: the profile's)."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    split: str = _split_option(),
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     shift: str = typer.Option("displace_object", help="The task's disturbance injected as the OoD shift."),
     slip: str = typer.Option("action_noise", help="The task's action-noise disturbance used as the transient slip "
@@ -496,9 +510,8 @@ def timing(
     workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
 ) -> None:
     """Timing: detection delay after an injected OoD shift, recovery after a slip -> results/<profile>/timing.csv."""
-    from fgbench.profile import PROFILES
 
-    prof = _guard(PROFILES.get, profile).with_overrides(alpha=alpha)
+    prof = _profile(profile, split, alpha=alpha)
     prof.apply_sim()
     options = dict(shift=shift, slip=slip or None, n=n, within=recover_within)
     seed_list = range(seeds if seeds is not None else prof.detector_seeds)
@@ -512,15 +525,15 @@ def ablate(
     modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
     ablation: Optional[List[str]] = typer.Option(None, "--ablation", "-a", help="Ablation(s) (default: all of Table 4)."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
+    split: str = _split_option(),
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     workers: Optional[int] = typer.Option(None, help="Rollout worker processes (default: 2)."),
     force: bool = typer.Option(False, help="Re-evaluate even if cached."),
 ) -> None:
     """FailGuard's Table-4 ablations on identical rollouts -> results/<profile>/ablation.csv."""
-    from fgbench.profile import PROFILES
     from fgbench.protocols.ablation import ABLATED
 
-    prof = _guard(PROFILES.get, profile)
+    prof = _profile(profile, split)
     prof.apply_sim()
     seed_list = range(seeds if seeds is not None else prof.detector_seeds)
     _run_one(Job("ablation", task, modality, (ABLATED,), tuple(seed_list), dict(ablations=ablation)), prof,
@@ -661,6 +674,7 @@ def bundle_import(
 @app.command("leaderboard")
 def leaderboard(
     profile: str = typer.Option("default", "--profile", "-p", help="Whose results: results/<profile>/."),
+    split: str = _split_option(),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Markdown file to write (default: leaderboard.md "
                                        "for the default profile, results/<profile>/leaderboard.md for others)."),
 ) -> None:
@@ -668,7 +682,7 @@ def leaderboard(
     from fgbench import leaderboard as lb
     from fgbench.results import results_dir
 
-    path = _guard(lb.write, results_dir(), profile, out or lb.default_output(profile))
+    path = _guard(lb.write, results_dir(), profile, out or _guard(lb.default_output, profile, split), split)
     console.print(f"wrote {path}", highlight=False)
 
 

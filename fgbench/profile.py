@@ -12,6 +12,19 @@ from fgbench.errors import SpecError
 from fgbench.registry import Registry
 
 
+SPLITS = {
+    "test": "the benchmark's results: every table, the leaderboard",
+    "dev": "a development split on seeds of its own, for choosing a detector's settings; never a result",
+}
+
+
+def results_name(profile: str, split: str = "test") -> str:
+    """results/<this>: a profile's results folder on a split."""
+    if split not in SPLITS:
+        raise SpecError(f"split {split!r} unknown; choose from {sorted(SPLITS)}")
+    return profile if split == "test" else f"{profile}-{split}"
+
+
 @dataclass(frozen=True)
 class Profile:
     name: str
@@ -50,7 +63,19 @@ class Profile:
     restart_seeds: int = 1  # detector seeds of the restart runs (each runs its own episodes)
     timing_cells: tuple[str, ...] = ()  # every profile detector, scored after an injected shift and a slip
     measured: str = ""  # wall time of a cold `run --all` on the 2-core development machine, as measured
+    # Which seeded episodes the protocols evaluate on: "test", the benchmark's results, or "dev", a
+    # development split with seeds of its own, for choosing a detector's settings (results/<name>-dev).
+    split: str = "test"
     source: str = ""
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise SpecError(f"profile {self.name!r}: split {self.split!r} unknown; choose from {sorted(SPLITS)}")
+
+    @property
+    def results_name(self) -> str:
+        """Its folder under results/: the profile's name, with the split's suffix off the test split."""
+        return results_name(self.name, self.split)
 
     def tasks(self, modality: str) -> tuple[str, ...]:
         return self.low_dim_tasks if modality == "low_dim" else self.image_tasks

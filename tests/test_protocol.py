@@ -266,3 +266,42 @@ def test_test_cap_below_a_batch_is_refused_in_one_line():
 
     with pytest.raises(SpecError, match="test_cap must be an integer >= test_rollouts"):
         Profile.parse({"name": "x", "low_dim_tasks": ["lift"], "test_rollouts": 30, "test_cap": 20}, "x.toml")
+
+
+def test_the_dev_split_rolls_out_seeds_of_its_own_beside_the_test_results(tmp_path, monkeypatch):
+    """`run --split dev` evaluates on test rollouts of seeds no other split uses, with the test
+    split's training and calibration rollouts (hence its fits), and writes results/<profile>-dev,
+    whose leaderboard says it is no result; an unknown split is a one-line error."""
+    from typer.testing import CliRunner
+
+    from fgbench.cli import app
+    from fgbench.profile import PROFILES
+    from fgbench.protocols import common
+    from fgbench.protocols.restart import EPISODE_SEED_BASE
+
+    monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results"))
+    args = ["run", "--task", "lift", "--profile", "smoke", "--workers", "1", "-d", "episode_length"]
+    result = CliRunner().invoke(app, [*args, "--split", "dev"])
+    assert result.exit_code == 0, result.output
+    assert not (tmp_path / "results" / "smoke").exists()
+    dev = pd.read_csv(tmp_path / "results" / "smoke-dev" / "detection.csv")
+    assert set(dev.profile) == {"smoke-dev"}
+    seeds = dev[dev.metric == "test_rollouts"].reason
+    assert seeds.str.startswith(f"seeds {common.SEED_BASE['dev']}-").all() and len(seeds) > 0
+    for policy_seed, rows in dev.groupby("policy_seed"):
+        test = common.collect_sets("lift", "low_dim", PROFILES.get("smoke"), workers=1, include_test=False,
+                                   policy_seed=int(policy_seed)).files
+        for files in rows.rollout_files.map(json.loads):
+            assert {k: files[k] for k in ("train", "calib", "policy")} == {k: test[k] for k in ("train", "calib", "policy")}
+    board = CliRunner().invoke(app, ["leaderboard", "--profile", "smoke", "--split", "dev"])
+    assert board.exit_code == 0, board.output
+    text = (tmp_path / "results" / "smoke-dev" / "leaderboard.md").read_text()
+    assert "profile `smoke`, dev split" in text and "never a result" in text
+    # every seeded range is its own
+    ends = {name: base + 1_000 for name, base in common.SEED_BASE.items()} | \
+        {f"restart {s}": b + 1_000 for s, b in EPISODE_SEED_BASE.items()}
+    starts = {**common.SEED_BASE, **{f"restart {s}": b for s, b in EPISODE_SEED_BASE.items()}}
+    spans = sorted((starts[k], ends[k]) for k in starts)
+    assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:]))
+    bad = CliRunner().invoke(app, [*args, "--split", "holdout"])
+    assert bad.exit_code == 2 and "split 'holdout' unknown" in bad.output

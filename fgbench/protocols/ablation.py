@@ -51,7 +51,7 @@ def run_ablation(task: str, modality: str, profile: Profile, ablations: list[str
     sets = collect_sets(task, modality, profile, workers=workers, policy_seed=policy_seed)
     seeds = list(range(profile.detector_seeds)) if seeds is None else seeds
     base = profile.detector_config.get(ABLATED, {})
-    out = results_dir() / profile.name / "ablation.csv"
+    out = results_dir() / profile.results_name / "ablation.csv"
     prov = provenance()
     jobs, names_of_jobs = [], []
     for name in names:

@@ -38,7 +38,8 @@ from fgbench.profile import Profile
 from fgbench.results import COLUMN_DEFAULTS
 from fgbench.taskspec import get_task
 
-SEED_BASE = {"train": 10_000, "calib": 20_000, "test": 30_000}  # disjoint seed ranges per split
+# disjoint seed ranges per split; "dev" stands in for "test" on a profile's development split
+SEED_BASE = {"train": 10_000, "calib": 20_000, "test": 30_000, "dev": 50_000}
 MIN_CLASS_COUNT = 20  # a pool with fewer failures or successes is insufficient: shown, never ranked
 ERROR_METRIC = "error"  # the metric of the one row that stands for an evaluation that raised
 # Streamed and batch scores of one rollout are the same numbers up to summation order: in float32
@@ -91,12 +92,14 @@ class RolloutSets:
 
 def collection_config(task: str, modality: str, profile: Profile, split: str, variant: str = IN_DOMAIN,
                       disturbance: str | None = None, n: int | None = None):
-    """The CollectConfig of one split's rollouts (`split` in SEED_BASE) of one condition: the one
-    definition every protocol collects with. `n` defaults to the profile's size of that split."""
+    """The CollectConfig of one split's rollouts ("train", "calib" or "test") of one condition: the
+    one definition every protocol collects with. "test" rollouts come from the profile's split
+    (`Profile.split`: the dev split's seeds are its own). `n` defaults to the profile's size of that split."""
     from fgbench.rollout import CollectConfig
 
     size = {"train": profile.train_rollouts, "calib": profile.calib_rollouts, "test": profile.test_rollouts}
-    return CollectConfig(task, modality, variant, n=size[split] if n is None else int(n), seed=SEED_BASE[split],
+    return CollectConfig(task, modality, variant, n=size[split] if n is None else int(n),
+                         seed=SEED_BASE[profile.split if split == "test" else split],
                          disturbance=disturbance, fixed_length=True, horizon=profile.horizon.get(task),
                          record_frames=records_frames(profile, modality))
 

@@ -79,7 +79,7 @@ def _metric_rows(labels, step_scores, threshold: float, cutoffs: dict[str, int],
 def _base_row(detector: str, seed: int, sets: RolloutSets, profile: Profile, task: str, modality: str) -> dict:
     config = profile.detector_config.get(detector, {})
     return {"task": task, "modality": modality, "policy_seed": sets.policy_seed, "demos_source": sets.demos_source,
-            "bundle": sets.bundle, "profile": profile.name,
+            "bundle": sets.bundle, "profile": profile.results_name,
             "detector": detector, "detector_kind": get_detector(detector).traits(**config).kind, "seed": seed,
             "detector_config": json.dumps(config, sort_keys=True), "rollout_files": json.dumps(sets.files)}
 
@@ -278,7 +278,7 @@ def start_detection(task: str, modality: str, detectors: list[str], profile: Pro
 
         if fitting is not None:
             fitting()
-        out = results_dir() / profile.name / "detection.csv"
+        out = results_dir() / profile.results_name / "detection.csv"
         prov = provenance()
         for rows in evaluations():
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)

@@ -53,7 +53,8 @@ from fgbench.taskspec import DisturbanceSpec, get_task
 SETTINGS = ("paper", "strict")
 P_DISTURB = 0.3  # the paper's probability of a disturbance per rollout
 MAX_RESTARTS = 2  # the paper's: three attempts in all
-EPISODE_SEED_BASE = 40_000  # episode i has seed base + i: disjoint from the detection protocol's splits
+# episode i has seed base + i, per profile split: disjoint from the detection protocol's splits
+EPISODE_SEED_BASE = {"test": 40_000, "dev": 60_000}
 RESTART_SEED_STRIDE = 1_000_000  # attempt k > 0 of episode seed s resets the env with seed s + k * stride
 DRAW_STREAM = 7  # rng stream of the disturbance draws, apart from the env's and the action noise's
 RESULT_KEY = ["task", "modality", "policy_seed", "detector", "seed", "setting", "pool", "metric"]
@@ -405,9 +406,9 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
     horizon = profile.horizon.get(task) or spec.horizon
     seeds = list(range(profile.detector_seeds)) if seeds is None else list(seeds)
     sets = collect_sets(task, modality, profile, workers=workers, include_test=False, policy_seed=policy_seed)
-    out = results_dir() / profile.name / "restart.csv"
+    out = results_dir() / profile.results_name / "restart.csv"
     prov = provenance()
-    episode_seeds = [EPISODE_SEED_BASE + i for i in range(n_episodes)]
+    episode_seeds = [EPISODE_SEED_BASE[profile.split] + i for i in range(n_episodes)]
     # the episode logic is this module: editing it reruns the episodes instead of reusing stale ones
     protocol_code = cache.config_hash(Path(__file__).read_text())
     for detector in detectors:
@@ -417,7 +418,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
         figure_record, headline = None, "paper" if "paper" in settings else settings[0]
         for seed in seeds:
             base = {"task": task, "modality": modality, "policy_seed": policy_seed, "demos_source": sets.demos_source,
-                    "profile": profile.name,
+                    "profile": profile.results_name,
                     "detector": detector, "seed": seed, "setting": "", "p_disturb": p, "max_restarts": max_restarts, "horizon": horizon,
                     "alpha": profile.alpha,
                     "episode_seeds": f"{episode_seeds[0]}-{episode_seeds[-1]}" if episode_seeds else "",
@@ -469,7 +470,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
             if figure_record is None and policy_seed == 0:  # Figure 2: the first policy and seed, headline setting
                 figure_record = json.loads(keys[headline].read_text())
-        figure = results_dir() / profile.name / "figures" / f"restart_{task}_{modality}_{detector}.png"
+        figure = results_dir() / profile.results_name / "figures" / f"restart_{task}_{modality}_{detector}.png"
         if figure_record is not None and plot_figure(figure_record, figure) is not None:
             log(f"figure: {figure}")
     return out

@@ -253,14 +253,14 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
     for case, d in cases.items():  # the detection protocol's test rollouts of these conditions
         config = collection_config(task, modality, profile, "test", IN_DOMAIN, d.name, n=n)
         rollouts[case], files[case] = collect_condition(sets.policy_path, config, workers)
-    out = results_dir() / profile.name / "timing.csv"
+    out = results_dir() / profile.results_name / "timing.csv"
     prov = provenance()
     panels: dict[str, dict] = {}
     for detector in detectors:
         config = profile.detector_config.get(detector, {})
         for seed in seeds:
             base = {"task": task, "modality": modality, "policy_seed": policy_seed, "demos_source": sets.demos_source,
-                    "profile": profile.name,
+                    "profile": profile.results_name,
                     "detector": detector, "seed": seed, "alpha": profile.alpha, "recover_within": within,
                     "detector_config": json.dumps(config, sort_keys=True),
                     "rollout_files": json.dumps({**{k: v for k, v in sets.files.items()
@@ -284,7 +284,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                 panels[detector] = seed_panels
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
     if panels and policy_seed == 0:
-        figure = results_dir() / profile.name / "figures" / f"timing_{task}_{modality}.png"
+        figure = results_dir() / profile.results_name / "figures" / f"timing_{task}_{modality}.png"
         plot_timing(panels, figure, title=f"{task}/{modality}: score around an injected OoD shift and a transient "
                                           f"slip (median with inter-quartile band, mean dotted; seed {seeds[0]})")
         log(f"figure: {figure}")
