@@ -98,3 +98,37 @@ def test_failguard_keeps_its_last_weights_when_every_evaluation_is_nan(monkeypat
     det.fit([r for r in synthetic_rollouts(seed=0, n=6, steps=20) if r.success])
     assert det.net is not None and len(det.history) >= 1
     assert np.all(np.isfinite(det.score(synthetic_rollouts(seed=1, n=1, steps=20)[0])))
+
+
+def _progressing(rng, T=40, delay=0):
+    """[h, a] moving along a half circle in T steps (two noise dimensions beside); with `delay`, the
+    same path started `delay` steps late: every state is one the successes pass, at the wrong time."""
+    from fgbench.data import Rollout
+
+    t = np.clip(np.arange(T) - delay, 0, None)
+    f = np.c_[np.cos(np.pi * t / T), np.sin(np.pi * t / T), rng.normal(0, 1, (T, 2))] + rng.normal(0, 0.05, (T, 4))
+    return Rollout(features=f.astype(np.float32), success=delay == 0, action_dim=1)
+
+
+def test_the_phase_input_tells_a_state_passed_early_from_the_same_state_late():
+    from sklearn.metrics import roc_auc_score
+
+    rng = np.random.default_rng(0)
+    train = [_progressing(rng) for _ in range(12)]
+    test = [_progressing(rng) for _ in range(10)] + [_progressing(rng, delay=20) for _ in range(10)]
+    auroc = {}
+    for phase in (0.0, 1.0):
+        det = FailGuardPlus(seed=0, **{**TINY, "steps": 150, "eval_every": 50, "batch_size": 16}, phase=phase)
+        det.fit(train)
+        auroc[phase] = roc_auc_score([r.success is False for r in test], [det.score(r).max() for r in test])
+    assert auroc[1.0] > 0.9 and auroc[1.0] > auroc[0.0] + 0.2, auroc
+    # the phase column: t / H standardised to spread `phase`, the same streamed as in batch
+    det = FailGuardPlus(seed=0, **TINY, phase=2.0)
+    det.fit(train)
+    column = det.inputs.rollout(test[0])[:, -1]
+    np.testing.assert_allclose(column, 2.0 * (np.arange(40) / 40 - 0.5) * np.sqrt(12), rtol=1e-6)
+    from fgbench.data import Frame
+
+    assert det.inputs.frame(Frame(t=7, features=test[0].features[7])) == pytest.approx(det.inputs.rollout(test[0])[7])
+    with pytest.raises(FgbenchError, match="phase must be >= 0"):
+        FailGuardPlus(phase=-1.0)

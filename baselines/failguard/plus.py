@@ -19,6 +19,11 @@ standardised [h, a]; what differs, each a switch with its own ablation (`ABLATIO
   pad_start       a window at the start of an episode is padded with copies of its first step, so
                   every window the net sees, in training and scoring, is `window` steps long
                   (short windows scored high and decided many rollouts' maxima).
+  phase           > 0: the episode phase t / H (H: the training successes' length) joins [h, a] as
+                  one more input, standardised to unit spread and scaled by `phase`, and is
+                  perturbed like every other input: a state the successes pass early (the approach)
+                  is normal early and novel late (a stall), which a score of the state alone
+                  cannot tell apart.
   select_on       "trajectories": early stopping keeps the checkpoint whose held-out training
                   successes' max scores best separate from the same successes with a shift or
                   jitter injected from a random step (trajectory-level, as the benchmark scores),
@@ -60,6 +65,7 @@ class FailGuardPlusConfig(FailGuardConfig):
     pad_start: bool = True
     squash: float = 6.0  # inputs pass through squash x tanh(x / squash): far from the data looks like its edge
     distance_weight: float = 0.0  # adds w x (squared Mahalanobis distance of the step / its training median)
+    phase: float = 0.0  # > 0: the episode phase joins the inputs with this spread (0: off)
     select_on: str = "trajectories"
     validation_copies: int = 2  # perturbed copies of each held-out success per kind (shift, jitter)
 
@@ -71,10 +77,40 @@ class FailGuardPlusConfig(FailGuardConfig):
                 self.between_spread < 0.0:
             raise FgbenchError("failguard_plus needs 0 <= offset_fraction <= 1, 0 < scale_min <= scale_max, "
                                "between_spread >= 0")
+        if self.phase < 0:
+            raise FgbenchError(f"failguard_plus phase must be >= 0 (0: off), got {self.phase}")
         if self.select_on not in SELECT_ON:
             raise FgbenchError(f"failguard_plus select_on {self.select_on!r} unknown; choose from {SELECT_ON}")
         if self.select_on == "trajectories" and not self.use_bce:
             raise FgbenchError("failguard_plus select_on = 'trajectories' scores with the BCE head; keep use_bce")
+
+
+class _PhasedInputs:
+    """An InputStandardiser's standardised inputs with the episode phase appended as a last column:
+    `weight` x (t / H - 1/2) x √12, H the longest training success, so t uniform over [0, H)
+    has spread `weight`."""
+
+    def __init__(self, inputs, weight: float):
+        self.inputs, self.weight, self.horizon = inputs, float(weight), None
+
+    def _phase(self, t: np.ndarray) -> np.ndarray:
+        return (self.weight * (np.asarray(t, dtype=np.float64) / self.horizon - 0.5) * math.sqrt(12.0))
+
+    def fit(self, successes) -> None:
+        self.inputs.fit(successes)
+        self.horizon = max(len(r) for r in successes)
+
+    @property
+    def dim(self) -> int:
+        return self.inputs.dim + 1
+
+    def rollout(self, rollout) -> np.ndarray:
+        x = self.inputs.rollout(rollout)
+        return np.concatenate([x, self._phase(np.arange(len(x)))[:, None].astype(x.dtype)], axis=1)
+
+    def frame(self, frame) -> np.ndarray:
+        x = self.inputs.frame(frame)
+        return np.append(x, self._phase(frame.t).astype(x.dtype))
 
 
 class _PlusTrajectories(_Trajectories):
@@ -113,10 +149,15 @@ class FailGuardPlus(FailGuard):
     _config_class = FailGuardPlusConfig
     _trajectories = _PlusTrajectories
 
+    def __init__(self, seed: int = 0, **config):
+        super().__init__(seed=seed, **config)
+        if self.cfg.phase > 0:
+            self.inputs = _PhasedInputs(self.inputs, self.cfg.phase)
+
     def _make_net(self, feature_dim: int):
         from fgbench.baselines.failguard.net import FailGuardNet
 
-        return FailGuardNet(feature_dim, self.cfg, squash=self.cfg.squash)
+        return FailGuardNet(self.inputs.dim, self.cfg, squash=self.cfg.squash)  # with the phase, if any
 
     # -- the distance term ----------------------------------------------------------------------
     def fit(self, train) -> None:
