@@ -523,20 +523,21 @@ def timing(
 def ablate(
     task: str = typer.Option(..., "--task", "-t", help="Task, e.g. square."),
     modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
-    ablation: Optional[List[str]] = typer.Option(None, "--ablation", "-a", help="Ablation(s) (default: all of Table 4)."),
+    detector: str = typer.Option("failguard", "--detector", "-d", help="Whose ablations: failguard (the paper's "
+                                 "Table 4) or another detector that declares some (failguard_plus)."),
+    ablation: Optional[List[str]] = typer.Option(None, "--ablation", "-a", help="Ablation(s) (default: all the "
+                                                 "detector declares)."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
     split: str = _split_option(),
     seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
     workers: Optional[int] = typer.Option(None, help="Rollout worker processes (default: 2)."),
     force: bool = typer.Option(False, help="Re-evaluate even if cached."),
 ) -> None:
-    """FailGuard's Table-4 ablations on identical rollouts -> results/<profile>/ablation.csv."""
-    from fgbench.protocols.ablation import ABLATED
-
+    """A detector's ablations (FailGuard's Table 4 by default) on identical rollouts -> results/<profile>/ablation.csv."""
     prof = _profile(profile, split)
     prof.apply_sim()
     seed_list = range(seeds if seeds is not None else prof.detector_seeds)
-    _run_one(Job("ablation", task, modality, (ABLATED,), tuple(seed_list), dict(ablations=ablation)), prof,
+    _run_one(Job("ablation", task, modality, (detector,), tuple(seed_list), dict(ablations=ablation)), prof,
              workers, force)
 
 

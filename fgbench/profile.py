@@ -56,7 +56,8 @@ class Profile:
     # a policy_config seed); every protocol runs on each, and tables report the spread over them
     policy_seeds: int = 1
     # the other protocols `run --all` runs, each on "task/modality" cells
-    ablation_cells: tuple[str, ...] = ()  # FailGuard's Table-4 ablations
+    ablation_cells: tuple[str, ...] = ()  # each ablation detector's ablations on these cells
+    ablation_detectors: tuple[str, ...] = ("failguard",)  # FailGuard's is the paper's Table 4
     ablation_seeds: int = 1
     restart_cells: tuple[str, ...] = ()
     restart_detectors: tuple[str, ...] = ("failguard",)

@@ -38,3 +38,29 @@ def test_every_ablation_scores_the_same_rollouts(tmp_path, monkeypatch, patched_
 def test_unknown_ablation_names_the_known_ones(patched_sets):
     with pytest.raises(UnknownNameError, match="laplace_noise"):
         ablation.run_ablation("lift", "low_dim", PROFILES.get("smoke"), ablations=["no_such_thing"])
+
+
+def test_failguard_plus_ablations_sit_beside_failguards_in_one_table(tmp_path, monkeypatch, patched_sets):
+    """Another detector's ablations: rows keyed by detector, its own leaderboard section without the
+    paper's column; a detector that declares none is refused in one line."""
+    from fgbench.errors import FgbenchError
+    from fgbench.protocols.base import PROTOCOLS
+
+    monkeypatch.setenv("FGBENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("FGBENCH_RESULTS", str(tmp_path / "results"))
+    profile = PROFILES.get("smoke").with_overrides(detector_config={"failguard": TINY, "failguard_plus": TINY},
+                                                   detector_seeds=1)
+    ablation.run_ablation("lift", "low_dim", profile, ablations=["full", "no_bce"], workers=1, log=lambda m: None)
+    path = ablation.run_ablation("lift", "low_dim", profile, ablations=["full", "no_squash"], workers=1,
+                                 log=lambda m: None, detector="failguard_plus")
+    df = pd.read_csv(path)
+    assert {(d, a) for d, a in zip(df.detector, df.ablation)} == {
+        ("failguard", "full"), ("failguard", "no_bce"), ("failguard_plus", "full"), ("failguard_plus", "no_squash")}
+    squash = df[(df.detector == "failguard_plus")].drop_duplicates("ablation").set_index("ablation").detector_config
+    assert '"squash": 0.0' in squash["no_squash"] and "squash" not in squash["full"]
+    section = "\n".join(PROTOCOLS.get("ablation").section(df, {}, "smoke"))
+    assert section.index("## FailGuard ablations (the paper's Table 4)") < section.index("## failguard_plus ablations")
+    plus_part = section[section.index("## failguard_plus ablations"):]
+    assert "| no_squash |" in plus_part and "paper AUROC" not in plus_part
+    with pytest.raises(FgbenchError, match="declares no ablations"):
+        ablation.run_ablation("lift", "low_dim", profile, detector="mahalanobis", workers=1)
