@@ -136,18 +136,21 @@ def test_fit(benchmark, label, smoke_profile, train_rollouts):
                figure=f"{name}.fit, smoke config" + (f", {len(train)} rollouts ({steps} steps)" if train else ""))
 
 
-def test_fit_failguard_default_profile(benchmark, train_rollouts):
-    """FailGuard's cost per training step at the default profile's size (its steps scale the stage)."""
+@pytest.mark.parametrize("name", ["failguard", "failguard_plus"])
+def test_fit_failguard_default_profile(benchmark, train_rollouts, name):
+    """FailGuard's and failguard_plus's cost per training step at the default profile's size (their
+    steps scale the stage), side by side on the same rollouts."""
     from fgbench.profile import PROFILES
 
-    config = dict(PROFILES.get("default").detector_config["failguard"])
+    config = dict(PROFILES.get("default").detector_config[name])
     steps = size(20, 5)
     config.update(steps=steps, eval_every=steps)
-    cls = DETECTORS.get("failguard")
+    cls = DETECTORS.get(name)
     with measure_memory(benchmark.extra_info):
         benchmark.pedantic(lambda: cls(seed=0, **config).fit(train_rollouts), rounds=1, iterations=1)
-    set_figure(benchmark, id="fit/failguard-default-profile", group="training", kind="time", unit="ms/step",
+    set_figure(benchmark, id=f"fit/{name}-default-profile", group="training", kind="time", unit="ms/step",
                work=steps,
-               figure=f"failguard.fit at the default profile's size (batch {config['batch_size']}, window "
-                      f"{config['window']}), per training step ({steps} steps, one validation pass included)",
-               notes=[f"the default profile trains {PROFILES.get('default').detector_config['failguard']['steps']} steps"])
+               figure=f"{name}.fit at the default profile's size (batch {config['batch_size']}, window "
+                      f"{config['window']}, {config.get('negatives_per_positive', 4)} negatives per positive), per "
+                      f"training step ({steps} steps, one validation pass included)",
+               notes=[f"the default profile trains {PROFILES.get('default').detector_config[name]['steps']} steps"])
