@@ -51,6 +51,7 @@ ABLATIONS_PLUS: dict[str, dict] = {
     "no_start_padding": {"pad_start": False},
     "no_squash": {"squash": 0.0},
     "select_on_loss": {"select_on": "loss"},
+    "no_phase": {"phase": 0.0},
 }
 
 
@@ -65,7 +66,7 @@ class FailGuardPlusConfig(FailGuardConfig):
     pad_start: bool = True
     squash: float = 6.0  # inputs pass through squash x tanh(x / squash): far from the data looks like its edge
     distance_weight: float = 0.0  # adds w x (squared Mahalanobis distance of the step / its training median)
-    phase: float = 0.0  # > 0: the episode phase joins the inputs with this spread (0: off)
+    phase: float = 1.0  # > 0: the episode phase joins the inputs with this spread (0: off)
     select_on: str = "trajectories"
     validation_copies: int = 2  # perturbed copies of each held-out success per kind (shift, jitter)
 
