@@ -105,6 +105,14 @@ class _PhasedInputs:
     def dim(self) -> int:
         return self.inputs.dim + 1
 
+    @property
+    def mean(self) -> np.ndarray:  # of the raw inputs (the phase is computed, not standardised)
+        return self.inputs.mean
+
+    @property
+    def std(self) -> np.ndarray:
+        return self.inputs.std
+
     def rollout(self, rollout) -> np.ndarray:
         x = self.inputs.rollout(rollout)
         return np.concatenate([x, self._phase(np.arange(len(x)))[:, None].astype(x.dtype)], axis=1)
