@@ -474,7 +474,6 @@ def restart(
     force: bool = typer.Option(False, help="Rerun the episodes even if cached."),
 ) -> None:
     """Restart experiment: stop at an alarm, reset, retry (at most twice) -> results/<profile>/restart.csv."""
-
     prof = _profile(profile, split, alpha=alpha)
     prof.apply_sim()
     options = dict(settings=setting or ["paper"], episodes=episodes, p=p_disturb, max_restarts=max_restarts)
@@ -510,7 +509,6 @@ def timing(
     workers: Optional[int] = typer.Option(None, help="Worker processes (default: 2)."),
 ) -> None:
     """Timing: detection delay after an injected OoD shift, recovery after a slip -> results/<profile>/timing.csv."""
-
     prof = _profile(profile, split, alpha=alpha)
     prof.apply_sim()
     options = dict(shift=shift, slip=slip or None, n=n, within=recover_within)

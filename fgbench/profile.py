@@ -14,7 +14,7 @@ from fgbench.registry import Registry
 
 SPLITS = {
     "test": "the benchmark's results: every table, the leaderboard",
-    "dev": "a development split on seeds of its own, for choosing a detector's settings; never a result",
+    "dev": "a development split, for choosing a detector's settings; never a result",
 }
 
 
