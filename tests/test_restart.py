@@ -336,4 +336,10 @@ def test_restart_and_timing_smoke_runs_end_to_end(tmp_path, monkeypatch):
     assert set(tm.case) == {"shift", "slip"} and {"detected_fraction", "returns_below_tau_within_n"} <= set(tm.metric)
     onset = tm[(tm.metric == "onset_step") & (tm.case == "shift")].value.iloc[0]
     assert onset == 25  # lift's displace_object step
-    assert (tmp_path / "results" / "smoke" / "figures" / "timing_lift_low_dim.png").exists()
+    figure = tmp_path / "results" / "smoke" / "figures" / "timing_lift_low_dim.png"
+    assert figure.exists()  # the first figure of a cell is drawn even from a subset of the profile's detectors
+    drawn = figure.stat().st_mtime_ns
+    again = CliRunner().invoke(app, ["timing", "--task", "lift", "--profile", "smoke", "-d", "mahalanobis",
+                                     "--alpha", "0.25", "--n", "2", "--workers", "1"], env={"COLUMNS": "200"})
+    assert again.exit_code == 0, again.output
+    assert "left as it was" in again.output and figure.stat().st_mtime_ns == drawn  # a drawn one never loses detectors

@@ -283,12 +283,12 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
             if seed == seeds[0] and seed_panels:
                 panels[detector] = seed_panels
             upsert_rows(out, [{**r, **prov} for r in rows], key=RESULT_KEY)
+    figure = results_dir() / profile.results_name / "figures" / f"timing_{task}_{modality}.png"
     missing = [d for d in profile.detectors if d not in detectors]
-    if panels and policy_seed == 0 and missing:  # the figure shows the profile's detectors: never fewer
-        log(f"figure timing_{task}_{modality}.png left as it was: this run scored {len(detectors)} of the profile's "
+    if panels and policy_seed == 0 and missing and figure.exists():  # a drawn figure never loses detectors
+        log(f"figure {figure.name} left as it was: this run scored {len(detectors)} of the profile's "
             f"detectors; `fgbench timing -t {task}` without -d redraws it")
     elif panels and policy_seed == 0:
-        figure = results_dir() / profile.results_name / "figures" / f"timing_{task}_{modality}.png"
         plot_timing(panels, figure, title=f"{task}/{modality}: score around an injected OoD shift and a transient "
                                           f"slip (median with inter-quartile band, mean dotted; seed {seeds[0]})")
         log(f"figure: {figure}")
