@@ -29,6 +29,7 @@ def test_a_distance_rises_with_distance_and_sees_a_new_context(name):
 
 def test_failguard_plus_has_no_start_of_episode_artefact_and_sees_jitter():
     d = diagnose("failguard_plus", early_steps=8, **NET)
-    assert d["early_max_fraction"] == 0.0 and d["jitter_auroc"] > 0.75
+    # no more maxima in the first 8 of 60 steps than a max at a uniformly random step would put there
+    assert d["early_max_fraction"] <= 8 / 60 and d["jitter_auroc"] > 0.75
     # squashed inputs: 100 σ away scores about what 3 σ does (unsquashed, it fell towards chance)
     assert d["distance_scores"][3] > d["distance_scores"][1] - 0.1

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from fgbench.baselines.failguard import FailGuard, FailGuardPlus, FailGuardPlusConfig
-from fgbench.baselines.failguard.plus import _PlusTrajectories
+from fgbench.baselines.failguard.net import FailGuardNet
+from fgbench.baselines.failguard.plus import _FullWindowNet, _PlusTrajectories
 from fgbench.errors import FgbenchError
 from fgbench.testing import synthetic_rollouts
 
@@ -64,6 +65,29 @@ def test_start_padding_makes_every_window_full_length():
     early = int(np.flatnonzero(end.numpy() == 2)[0])
     f = traj.feats[0]
     assert torch.equal(x[early], torch.cat([f[:1].expand(3, -1), f[:3]]))
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_the_full_window_net_computes_the_full_nets_last_step_and_its_gradients(layers):
+    cfg = FailGuardPlusConfig(**{**TINY, "layers": layers, "dropout": 0.0})
+    torch.manual_seed(0)
+    full, fast = FailGuardNet(5, cfg, squash=6.0), _FullWindowNet(5, cfg, squash=6.0)
+    fast.load_state_dict(full.state_dict())
+    x = 3 * torch.randn(7, cfg.window, 5, generator=torch.Generator().manual_seed(1))
+    last = torch.full((7,), cfg.window - 1)
+    for net in (full, fast):
+        net.train()  # no dropout: the training graph, whose gradients must agree too
+    (e_full, logit_full), (e_fast, logit_fast) = full(x, last), fast(x, last)
+    assert torch.allclose(e_fast, e_full, atol=1e-5) and torch.allclose(logit_fast, logit_full, atol=1e-5)
+    (e_full.square().sum() + logit_full.sum()).backward()
+    (e_fast.square().sum() + logit_fast.sum()).backward()
+    for (name, a), b in zip(full.named_parameters(), fast.parameters()):
+        assert torch.allclose(b.grad, a.grad, atol=1e-4), name
+    train = [r for r in synthetic_rollouts(seed=0, n=4, steps=12) if r.success]
+    for pad_start, net_class in ((True, _FullWindowNet), (False, FailGuardNet)):  # short windows need every step
+        det = FailGuardPlus(**TINY, pad_start=pad_start)
+        det.fit(train)
+        assert type(det.net) is net_class
 
 
 def test_the_distance_term_makes_the_score_rise_with_distance():

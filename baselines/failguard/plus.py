@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from fgbench.baselines.failguard.detector import FailGuard, FailGuardConfig, _Trajectories
+from fgbench.baselines.failguard.net import FailGuardNet
 from fgbench.detector import register_detector
 from fgbench.errors import FgbenchError
 
@@ -152,6 +153,28 @@ class _PlusTrajectories(_Trajectories):
         return noisy * valid
 
 
+class _FullWindowNet(FailGuardNet):
+    """FailGuard's net for windows that are always `window` steps long (start padding): only the
+    last step's output is read, so the last layer is computed there alone (its keys and values
+    still see every step). The same function as FailGuardNet's at ~60 % of a training step's cost:
+    most of a full-window step went to that layer's queries, feed-forward and their gradients at
+    the steps nobody reads."""
+
+    def forward(self, x: torch.Tensor, last: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.squash > 0:
+            x = self.squash * torch.tanh(x / self.squash)
+        length = x.shape[1]
+        h = self.input_map(x) + self.position.weight[:length]
+        *first, final = self.transformer.layers
+        for layer in first:
+            h = layer(h, src_mask=self.causal[:length, :length], is_causal=True)
+        y = final.norm1(h)  # norm_first, as FailGuardNet builds its layers
+        out = h[:, -1:] + final.dropout1(final.self_attn(y[:, -1:], y, y, need_weights=False)[0])
+        ff = final.linear2(final.dropout(final.activation(final.linear1(final.norm2(out)))))
+        e = self.norm(out + final.dropout2(ff))[:, 0]
+        return e, self.head(e).squeeze(-1)
+
+
 @register_detector("failguard_plus")
 class FailGuardPlus(FailGuard):
     ablations = ABLATIONS_PLUS
@@ -164,9 +187,8 @@ class FailGuardPlus(FailGuard):
             self.inputs = _PhasedInputs(self.inputs, self.cfg.phase)
 
     def _make_net(self, feature_dim: int):
-        from fgbench.baselines.failguard.net import FailGuardNet
-
-        return FailGuardNet(self.inputs.dim, self.cfg, squash=self.cfg.squash)  # with the phase, if any
+        net_class = _FullWindowNet if self.cfg.pad_start else FailGuardNet
+        return net_class(self.inputs.dim, self.cfg, squash=self.cfg.squash)  # with the phase, if any
 
     # -- the distance term ----------------------------------------------------------------------
     def fit(self, train) -> None:
