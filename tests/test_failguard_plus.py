@@ -1,8 +1,6 @@
 """failguard_plus: its negatives, start padding, distance term and model selection; FailGuard's
 early stopping survives NaN evaluations."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -109,19 +107,11 @@ def test_model_selection_on_held_out_trajectories_is_recorded():
     det = FailGuardPlus(seed=0, **TINY)
     det.fit([r for r in synthetic_rollouts(seed=0, n=10, steps=30) if r.success])
     assert all(0.0 <= h["valid_trajectory_auroc"] <= 1.0 for h in det.history)
-    # the held-out perturbations' size sets how hard the criterion is: far smaller ones are not told apart
-    valid = det._trajectories([det.inputs.rollout(r) for r in synthetic_rollouts(seed=1, n=6, steps=30) if r.success],
-                              [0] * 3, det.cfg, det.k_hidden)
-    auroc = {}
-    for noise in (0.01, 3.0):
-        det.cfg = dataclasses.replace(det.cfg, validation_noise=noise)
-        auroc[noise] = -det._selection_criterion(det.net, valid, {})
-    assert auroc[0.01] < 0.7 < auroc[3.0], auroc  # 0.53 and 0.86 when written
 
 
 def test_invalid_plus_configs_are_rejected():
     for bad in ({"offset_fraction": 1.5}, {"scale_min": 2.0, "scale_max": 1.0}, {"select_on": "luck"}, {"noise": "laplace"},
-                {"use_bce": False}, {"validation_noise": 0.0}):
+                {"use_bce": False}):
         with pytest.raises(FgbenchError):
             FailGuardPlus(**bad)
 

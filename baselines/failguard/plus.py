@@ -70,7 +70,6 @@ class FailGuardPlusConfig(FailGuardConfig):
     phase: float = 1.0  # > 0: the episode phase joins the inputs with this spread (0: off)
     select_on: str = "trajectories"
     validation_copies: int = 2  # perturbed copies of each held-out success per kind (shift, jitter)
-    validation_noise: float = 1.0  # their size, in units of the negatives' σ
 
     def validate(self) -> None:
         super().validate()
@@ -80,8 +79,6 @@ class FailGuardPlusConfig(FailGuardConfig):
                 self.between_spread < 0.0:
             raise FgbenchError("failguard_plus needs 0 <= offset_fraction <= 1, 0 < scale_min <= scale_max, "
                                "between_spread >= 0")
-        if self.validation_noise <= 0:
-            raise FgbenchError(f"failguard_plus validation_noise must be > 0, got {self.validation_noise}")
         if self.phase < 0:
             raise FgbenchError(f"failguard_plus phase must be >= 0 (0: off), got {self.phase}")
         if self.select_on not in SELECT_ON:
@@ -223,8 +220,7 @@ class FailGuardPlus(FailGuard):
         successes, perturbed = [], []
         rng = torch.Generator().manual_seed(self.seed + 3)
         for f in valid.feats:
-            sigma = torch.sqrt(f.std(0, unbiased=False) ** 2 + self.cfg.between_spread**2) * valid.noise_mask \
-                * self.cfg.validation_noise
+            sigma = torch.sqrt(f.std(0, unbiased=False) ** 2 + self.cfg.between_spread**2) * valid.noise_mask
             successes.append(self._windows_of(net, f)[1].max())
             for _ in range(self.cfg.validation_copies):
                 onset = int(torch.randint(len(f), (1,), generator=rng))
