@@ -1,4 +1,4 @@
-"""failguard_plus: its negatives, start padding, distance term and model selection; FailGuard's
+"""failguard_plus: its negatives, start padding, distance term, model selection and kNN score; FailGuard's
 early stopping survives NaN evaluations."""
 
 import numpy as np
@@ -111,9 +111,25 @@ def test_model_selection_on_held_out_trajectories_is_recorded():
 
 def test_invalid_plus_configs_are_rejected():
     for bad in ({"offset_fraction": 1.5}, {"scale_min": 2.0, "scale_max": 1.0}, {"select_on": "luck"}, {"noise": "laplace"},
-                {"use_bce": False}):
+                {"use_bce": False}, {"score_on": "luck"}, {"knn_k": 0}):
         with pytest.raises(FgbenchError):
             FailGuardPlus(**bad)
+
+
+def test_the_knn_score_is_the_cosine_distance_to_the_training_successes_window_bank():
+    train = [r for r in synthetic_rollouts(seed=0, n=10, steps=30) if r.success]
+    det = FailGuardPlus(seed=0, **TINY, knn_k=1, knn_stride=2)
+    det.fit(train)
+    assert len(det._bank) == sum((len(r) + 1) // 2 for r in train)
+    embeddings, scores = det.embeddings(train[0])
+    np.testing.assert_allclose(scores[::2], 0.0, atol=1e-5)  # those windows are in the bank
+    held_out = synthetic_rollouts(seed=1, n=1, steps=30)[0]
+    e, s = det.embeddings(held_out)
+    z = e / np.linalg.norm(e, axis=1, keepdims=True)
+    np.testing.assert_allclose(s, 1 - (z @ det._bank.numpy().T).max(1), atol=1e-5)
+    head = FailGuardPlus(seed=0, **TINY, knn_k=1, score_on="head")
+    head.fit(train)
+    assert head._bank is None and not np.allclose(head.score(held_out), s)
 
 
 def test_failguard_keeps_its_last_weights_when_every_evaluation_is_nan(monkeypatch):

@@ -28,6 +28,12 @@ standardised [h, a]; what differs, each a switch with its own ablation (`ABLATIO
                   successes' max scores best separate from the same successes with a shift or
                   jitter injected from a random step (trajectory-level, as the benchmark scores),
                   "loss": FailGuard's held-out window loss.
+  score_on        "knn": a step's score is 1 - the mean cosine similarity of its window's embedding
+                  to its `knn_k` nearest among the training successes' window embeddings (every
+                  `knn_stride`-th window, kept with the fitted detector); "head": the BCE head's
+                  σ(ŷ), as FailGuard scores. The head learns one boundary around the simulated
+                  negatives; the embedding space the contrastive loss shaped also places real
+                  failures, which were never simulated, away from every success window.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from fgbench.detector import register_detector
 from fgbench.errors import FgbenchError
 
 SELECT_ON = ("trajectories", "loss")
+SCORE_ON = ("knn", "head")
 
 ABLATIONS_PLUS: dict[str, dict] = {
     "no_between_spread": {"between_spread": 0.0},
@@ -53,6 +60,7 @@ ABLATIONS_PLUS: dict[str, dict] = {
     "no_squash": {"squash": 0.0},
     "select_on_loss": {"select_on": "loss"},
     "no_phase": {"phase": 0.0},
+    "score_on_head": {"score_on": "head"},
 }
 
 
@@ -70,6 +78,9 @@ class FailGuardPlusConfig(FailGuardConfig):
     phase: float = 1.0  # > 0: the episode phase joins the inputs with this spread (0: off)
     select_on: str = "trajectories"
     validation_copies: int = 2  # perturbed copies of each held-out success per kind (shift, jitter)
+    score_on: str = "knn"
+    knn_k: int = 5
+    knn_stride: int = 2  # consecutive windows are near duplicates: every 2nd one is bank enough
 
     def validate(self) -> None:
         super().validate()
@@ -83,6 +94,10 @@ class FailGuardPlusConfig(FailGuardConfig):
             raise FgbenchError(f"failguard_plus phase must be >= 0 (0: off), got {self.phase}")
         if self.select_on not in SELECT_ON:
             raise FgbenchError(f"failguard_plus select_on {self.select_on!r} unknown; choose from {SELECT_ON}")
+        if self.score_on not in SCORE_ON:
+            raise FgbenchError(f"failguard_plus score_on {self.score_on!r} unknown; choose from {SCORE_ON}")
+        if self.knn_k < 1 or self.knn_stride < 1:
+            raise FgbenchError(f"failguard_plus needs knn_k >= 1 and knn_stride >= 1, got {self.knn_k}, {self.knn_stride}")
         if self.select_on == "trajectories" and not self.use_bce:
             raise FgbenchError("failguard_plus select_on = 'trajectories' scores with the BCE head; keep use_bce")
 
@@ -190,8 +205,24 @@ class FailGuardPlus(FailGuard):
         net_class = _FullWindowNet if self.cfg.pad_start else FailGuardNet
         return net_class(self.inputs.dim, self.cfg, squash=self.cfg.squash)  # with the phase, if any
 
-    # -- the distance term ----------------------------------------------------------------------
     def fit(self, train) -> None:
+        self._bank = None  # model selection, inside FailGuard.fit, scores with the head
+        self._fit_distance(train)
+        super().fit(train)
+        if self.cfg.score_on == "knn":
+            successes = [r for r in train if r.success]
+            bank = torch.cat([torch.cat(self._windows(r)[0])[:: self.cfg.knn_stride] for r in successes])
+            self._bank = torch.nn.functional.normalize(bank, dim=-1)
+
+    def _score_embeddings(self, e: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        if getattr(self, "_bank", None) is None:
+            return super()._score_embeddings(e, logits)
+        similarity = torch.nn.functional.normalize(e, dim=-1) @ self._bank.T
+        k = min(self.cfg.knn_k, len(self._bank))
+        return 1 - similarity.topk(k, dim=-1).values.mean(-1)
+
+    # -- the distance term ----------------------------------------------------------------------
+    def _fit_distance(self, train) -> None:
         self._distance = None
         if self.cfg.distance_weight > 0:
             from sklearn.covariance import LedoitWolf
@@ -201,7 +232,6 @@ class FailGuardPlus(FailGuard):
             precision = LedoitWolf().fit(x).precision_
             d = np.einsum("td,de,te->t", x, precision, x)
             self._distance = (precision, float(np.median(d)))
-        super().fit(train)
 
     def _distance_term(self, f: np.ndarray) -> np.ndarray:
         """(T,) w x squared Mahalanobis distance of each standardised step over its training median."""
