@@ -180,8 +180,9 @@ def collect(policy_path: str | Path, config: CollectConfig, workers: int | None 
         seconds = [round(float(ep.attrs.pop("seconds")), 4) for ep in episodes]
         n_success = sum(bool(ep.attrs["success"]) for ep in episodes)
         write_dataset(tmp, episodes, env_args(config.env_config),
+                      # the policy's file name, not its path: the same rollouts from another checkout are the same bytes
                       attrs={"config": asdict(config), "policy_hash": phash, "successes": n_success,
-                             "policy_path": str(policy_path)},
+                             "policy_file": policy_path.name},
                       link_frames_to=f"{spec.frame_camera}_image")
         return {"episode_seconds": seconds}
 

@@ -1,5 +1,8 @@
 """Demos -> policy -> rollouts on a tiny Lift setup (seconds, not minutes)."""
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -187,10 +190,13 @@ def test_rollout_features_are_the_policy_hidden_state_and_action(short_rollouts)
                                    load_rollouts(path)[int(ep.attrs["seed"]) - 7].features[:, -7:], atol=1e-5)
 
 
-def test_collection_is_deterministic_across_runs_and_worker_counts(short_rollouts, tmp_path):
+def test_collection_is_deterministic_across_runs_worker_counts_and_checkouts(short_rollouts, tmp_path):
     policy_path, config, first = short_rollouts
-    again = collect(policy_path, config, workers=2, out=tmp_path / "b.hdf5")
-    # byte for byte: no timestamps or wall-clock seconds in the file (those go in its cache record)
+    elsewhere = tmp_path / "another" / "checkout" / Path(policy_path).name  # the same policy in another folder
+    elsewhere.parent.mkdir(parents=True)
+    shutil.copy(policy_path, elsewhere)
+    again = collect(elsewhere, config, workers=2, out=tmp_path / "b.hdf5")
+    # byte for byte: no timestamps, wall-clock seconds (those go in its cache record) or absolute paths in the file
     assert again.read_bytes() == first.read_bytes()
     assert len(cache.measured(again, "episode_seconds")) == config.n
     for a, b in zip(load_rollouts(first), load_rollouts(again)):
