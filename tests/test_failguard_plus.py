@@ -103,6 +103,39 @@ def test_the_distance_term_makes_the_score_rise_with_distance():
     assert scores[0] < scores[1] < scores[2]
 
 
+def test_the_distance_term_adds_the_mahalanobis_distance_in_units_of_held_out_successes_maxima():
+    from sklearn.covariance import LedoitWolf
+
+    from fgbench.baselines.failguard.plus import NULL_FOLDS
+
+    train = [r for r in synthetic_rollouts(seed=0, n=12, steps=30) if r.success]
+    plain = FailGuardPlus(seed=0, **TINY, distance_weight=0.0)
+    plain.fit(train)
+    fused = FailGuardPlus(seed=0, **TINY, distance_weight=0.5)
+    fused.fit(train)
+    _, learned_null, distance_null = fused._distance
+    # the nulls, brute force: each success scored against the other folds' successes only
+    x = [fused.inputs.rollout(r).astype(np.float64) for r in train]
+    e = [plain.embeddings(r)[0] for r in train]
+    folds = np.arange(len(train)) % NULL_FOLDS
+    learned, distance = [], []
+    for j in range(len(train)):
+        rest = [i for i in range(len(train)) if folds[i] != folds[j]]
+        bank = np.concatenate([e[i][::2] for i in rest])
+        bank /= np.linalg.norm(bank, axis=1, keepdims=True)
+        z = e[j] / np.linalg.norm(e[j], axis=1, keepdims=True)
+        learned.append((1 - np.sort(z @ bank.T, axis=1)[:, -5:].mean(1)).max())
+        distance.append(np.sqrt(LedoitWolf().fit(np.concatenate([x[i] for i in rest])).mahalanobis(x[j])).max())
+    assert learned_null == pytest.approx(np.median(learned), rel=1e-4)
+    assert distance_null == pytest.approx(np.median(distance), rel=1e-6)
+    # model selection never sees the term: the same net, and the score is the formula over it
+    held_out = synthetic_rollouts(seed=1, n=1, steps=30)[0]
+    f = fused.inputs.rollout(held_out).astype(np.float64)
+    d = np.sqrt(LedoitWolf().fit(np.concatenate(x)).mahalanobis(f))
+    np.testing.assert_allclose(fused.score(held_out), plain.score(held_out) / learned_null + 0.5 * d / distance_null,
+                               rtol=1e-4, atol=1e-6)
+
+
 def test_model_selection_on_held_out_trajectories_is_recorded():
     det = FailGuardPlus(seed=0, **TINY)
     det.fit([r for r in synthetic_rollouts(seed=0, n=10, steps=30) if r.success])
@@ -111,14 +144,14 @@ def test_model_selection_on_held_out_trajectories_is_recorded():
 
 def test_invalid_plus_configs_are_rejected():
     for bad in ({"offset_fraction": 1.5}, {"scale_min": 2.0, "scale_max": 1.0}, {"select_on": "luck"}, {"noise": "laplace"},
-                {"use_bce": False}, {"score_on": "luck"}, {"knn_k": 0}):
+                {"use_bce": False}, {"score_on": "luck"}, {"knn_k": 0}, {"distance_weight": -1.0}):
         with pytest.raises(FgbenchError):
             FailGuardPlus(**bad)
 
 
 def test_the_knn_score_is_the_cosine_distance_to_the_training_successes_window_bank():
     train = [r for r in synthetic_rollouts(seed=0, n=10, steps=30) if r.success]
-    det = FailGuardPlus(seed=0, **TINY, knn_k=1, knn_stride=2)
+    det = FailGuardPlus(seed=0, **TINY, knn_k=1, knn_stride=2, distance_weight=0.0)
     det.fit(train)
     assert len(det._bank) == sum((len(r) + 1) // 2 for r in train)
     embeddings, scores = det.embeddings(train[0])
@@ -127,7 +160,7 @@ def test_the_knn_score_is_the_cosine_distance_to_the_training_successes_window_b
     e, s = det.embeddings(held_out)
     z = e / np.linalg.norm(e, axis=1, keepdims=True)
     np.testing.assert_allclose(s, 1 - (z @ det._bank.numpy().T).max(1), atol=1e-5)
-    head = FailGuardPlus(seed=0, **TINY, knn_k=1, score_on="head")
+    head = FailGuardPlus(seed=0, **TINY, knn_k=1, score_on="head", distance_weight=0.0)
     head.fit(train)
     assert head._bank is None and not np.allclose(head.score(held_out), s)
 
@@ -158,7 +191,8 @@ def test_the_phase_input_tells_a_state_passed_early_from_the_same_state_late():
     test = [_progressing(rng) for _ in range(10)] + [_progressing(rng, delay=20) for _ in range(10)]
     auroc = {}
     for phase in (0.0, 1.0):
-        det = FailGuardPlus(seed=0, **{**TINY, "steps": 150, "eval_every": 50, "batch_size": 16}, phase=phase)
+        det = FailGuardPlus(seed=0, **{**TINY, "steps": 150, "eval_every": 50, "batch_size": 16}, phase=phase,
+                            distance_weight=0.0)  # the net's use of the phase alone
         det.fit(train)
         auroc[phase] = roc_auc_score([r.success is False for r in test], [det.score(r).max() for r in test])
     assert auroc[1.0] > 0.9 and auroc[1.0] > auroc[0.0] + 0.2, auroc

@@ -34,6 +34,11 @@ standardised [h, a]; what differs, each a switch with its own ablation (`ABLATIO
                   σ(ŷ), as FailGuard scores. The head learns one boundary around the simulated
                   negatives; the embedding space the contrastive loss shaped also places real
                   failures, which were never simulated, away from every success window.
+  distance_weight > 0: the score adds w x the step's Mahalanobis distance in the same inputs, each
+                  term divided by its null (the median maximum of a training success scored
+                  against the others): the net's embedding, like its head, is bounded far from the
+                  data, where a distance keeps rising; set after model selection, which scores
+                  the net alone.
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ from fgbench.errors import FgbenchError
 
 SELECT_ON = ("trajectories", "loss")
 SCORE_ON = ("knn", "head")
+NULL_FOLDS = 5  # folds by trajectory for the distance term's nulls
 
 ABLATIONS_PLUS: dict[str, dict] = {
     "no_between_spread": {"between_spread": 0.0},
@@ -61,6 +67,7 @@ ABLATIONS_PLUS: dict[str, dict] = {
     "select_on_loss": {"select_on": "loss"},
     "no_phase": {"phase": 0.0},
     "score_on_head": {"score_on": "head"},
+    "no_distance": {"distance_weight": 0.0},
 }
 
 
@@ -74,7 +81,7 @@ class FailGuardPlusConfig(FailGuardConfig):
     dims_fraction: float = 1.0  # each negative perturbs this share of the dimensions (at least one)
     pad_start: bool = True
     squash: float = 6.0  # inputs pass through squash x tanh(x / squash): far from the data looks like its edge
-    distance_weight: float = 0.0  # adds w x (squared Mahalanobis distance of the step / its training median)
+    distance_weight: float = 0.5  # > 0: adds w x the step's Mahalanobis distance, both terms in units of their null
     phase: float = 1.0  # > 0: the episode phase joins the inputs with this spread (0: off)
     select_on: str = "trajectories"
     validation_copies: int = 2  # perturbed copies of each held-out success per kind (shift, jitter)
@@ -96,6 +103,8 @@ class FailGuardPlusConfig(FailGuardConfig):
             raise FgbenchError(f"failguard_plus select_on {self.select_on!r} unknown; choose from {SELECT_ON}")
         if self.score_on not in SCORE_ON:
             raise FgbenchError(f"failguard_plus score_on {self.score_on!r} unknown; choose from {SCORE_ON}")
+        if self.distance_weight < 0:
+            raise FgbenchError(f"failguard_plus distance_weight must be >= 0 (0: off), got {self.distance_weight}")
         if self.knn_k < 1 or self.knn_stride < 1:
             raise FgbenchError(f"failguard_plus needs knn_k >= 1 and knn_stride >= 1, got {self.knn_k}, {self.knn_stride}")
         if self.select_on == "trajectories" and not self.use_bce:
@@ -206,40 +215,57 @@ class FailGuardPlus(FailGuard):
         return net_class(self.inputs.dim, self.cfg, squash=self.cfg.squash)  # with the phase, if any
 
     def fit(self, train) -> None:
-        self._bank = None  # model selection, inside FailGuard.fit, scores with the head
-        self._fit_distance(train)
+        self._bank = self._distance = None  # model selection, inside FailGuard.fit, scores with the net alone
         super().fit(train)
+        successes = [r for r in train if r.success]
+        windows = [self._windows(r) for r in successes]  # the net's own scores: no bank or distance yet
+        embeddings = [torch.cat(parts) for parts, _ in windows]
         if self.cfg.score_on == "knn":
-            successes = [r for r in train if r.success]
-            bank = torch.cat([torch.cat(self._windows(r)[0])[:: self.cfg.knn_stride] for r in successes])
-            self._bank = torch.nn.functional.normalize(bank, dim=-1)
+            self._bank = self._bank_of(embeddings)
+        if self.cfg.distance_weight > 0:
+            self._fit_distance(successes, embeddings, [scores for _, scores in windows])
+
+    def _bank_of(self, embeddings: list[torch.Tensor]) -> torch.Tensor:
+        return torch.nn.functional.normalize(torch.cat([e[:: self.cfg.knn_stride] for e in embeddings]), dim=-1)
+
+    def _knn(self, e: torch.Tensor, bank: torch.Tensor) -> torch.Tensor:
+        similarity = torch.nn.functional.normalize(e, dim=-1) @ bank.T
+        return 1 - similarity.topk(min(self.cfg.knn_k, len(bank)), dim=-1).values.mean(-1)
 
     def _score_embeddings(self, e: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
         if getattr(self, "_bank", None) is None:
             return super()._score_embeddings(e, logits)
-        similarity = torch.nn.functional.normalize(e, dim=-1) @ self._bank.T
-        k = min(self.cfg.knn_k, len(self._bank))
-        return 1 - similarity.topk(k, dim=-1).values.mean(-1)
+        return self._knn(e, self._bank)
 
     # -- the distance term ----------------------------------------------------------------------
-    def _fit_distance(self, train) -> None:
-        self._distance = None
-        if self.cfg.distance_weight > 0:
-            from sklearn.covariance import LedoitWolf
+    def _fit_distance(self, successes, embeddings: list[torch.Tensor], head_scores: list[np.ndarray]) -> None:
+        """The Mahalanobis distance (Ledoit-Wolf) in the net's inputs, and the nulls that put it and
+        the net's score in the same units: each one's median, over the training successes, of a
+        success's maximum when it is scored against the other successes only (`NULL_FOLDS` folds
+        by trajectory; the head's null is in-sample, the head having been trained on all of them)."""
+        from sklearn.covariance import LedoitWolf
 
-            self.inputs.fit([r for r in train if r.success])
-            x = np.concatenate([self.inputs.rollout(r) for r in train if r.success]).astype(np.float64)
-            precision = LedoitWolf().fit(x).precision_
-            d = np.einsum("td,de,te->t", x, precision, x)
-            self._distance = (precision, float(np.median(d)))
+        x = [self.inputs.rollout(r).astype(np.float64) for r in successes]
+        folds = np.arange(len(successes)) % min(NULL_FOLDS, len(successes))
+        learned_max, distance_max = np.zeros(len(successes)), np.zeros(len(successes))
+        for fold in np.unique(folds):
+            rest = np.flatnonzero(folds != fold)
+            model = LedoitWolf().fit(np.concatenate([x[j] for j in rest]))
+            bank = self._bank_of([embeddings[j] for j in rest]) if self._bank is not None else None
+            for j in np.flatnonzero(folds == fold):
+                distance_max[j] = np.sqrt(model.mahalanobis(x[j])).max()
+                learned_max[j] = float(self._knn(embeddings[j], bank).max()) if bank is not None else head_scores[j].max()
+        self._distance = (LedoitWolf().fit(np.concatenate(x)), max(float(np.median(learned_max)), 1e-12),
+                          max(float(np.median(distance_max)), 1e-12))
 
-    def _distance_term(self, f: np.ndarray) -> np.ndarray:
-        """(T,) w x squared Mahalanobis distance of each standardised step over its training median."""
+    def _with_distance(self, learned: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """(T,) the net's scores of standardised steps `f` (T, D), with the distance term if fitted:
+        learned / its null + distance_weight x Mahalanobis distance / its null."""
         if getattr(self, "_distance", None) is None:
-            return np.zeros(len(f))
-        precision, median = self._distance
-        f = np.asarray(f, dtype=np.float64)
-        return self.cfg.distance_weight * np.einsum("td,de,te->t", f, precision, f) / median
+            return learned
+        model, learned_null, distance_null = self._distance
+        distance = np.sqrt(model.mahalanobis(np.asarray(f, dtype=np.float64)))
+        return learned / learned_null + self.cfg.distance_weight * distance / distance_null
 
     # -- model selection ------------------------------------------------------------------------
     def _selection_criterion(self, net, valid: _Trajectories, record: dict) -> float:
@@ -269,7 +295,7 @@ class FailGuardPlus(FailGuard):
     def _windows_of(self, net, f: torch.Tensor) -> tuple[list[torch.Tensor], np.ndarray]:
         if not self.cfg.pad_start:
             parts, scores = super()._windows_of(net, f)
-            return parts, scores + self._distance_term(f.numpy())
+            return parts, self._with_distance(scores, f.numpy())
         W = self.cfg.window
         padded = torch.cat([f[:1].expand(W - 1, -1), f])
         windows = padded.unfold(0, W, 1).permute(0, 2, 1)  # (T, W, D): the window ending at each step
@@ -279,18 +305,18 @@ class FailGuardPlus(FailGuard):
             e, logit = net(chunk, torch.full((len(chunk),), W - 1))
             parts.append(e)
             scores.append(self._score_embeddings(e, logit).numpy())
-        return parts, np.concatenate(scores) + self._distance_term(f.numpy())
+        return parts, self._with_distance(np.concatenate(scores), f.numpy())
 
     @torch.no_grad()
     def step(self, frame) -> float:
         if not self.cfg.pad_start:
-            return super().step(frame) + float(self._distance_term(self.inputs.frame(frame)[None])[0])
+            return float(self._with_distance(np.array([super().step(frame)]), self.inputs.frame(frame)[None])[0])
         x = self.inputs.frame(frame)
         if not self._window:  # the first step stands in for the steps before the episode
             self._window.extend([x] * (self.cfg.window - 1))
         self._window.append(x)
         e, logit = self._online(torch.from_numpy(np.stack(self._window))[None], torch.tensor([self.cfg.window - 1]))
-        return float(self._score_embeddings(e, logit)[0]) + float(self._distance_term(x[None])[0])
+        return float(self._with_distance(self._score_embeddings(e, logit).numpy(), x[None])[0])
 
     def figures(self, context) -> list:
         """None of its own: FailGuard's Figures 5 and 7 show FailGuard's noise, not this detector's."""
