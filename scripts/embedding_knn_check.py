@@ -1,5 +1,6 @@
-"""Offline check: failguard_plus's BCE score against a k-nearest-neighbour distance in its own window
-embeddings, per detector seed and for the 3-seed average, on one cell's dev-split test rollouts.
+"""Offline check: failguard_plus's own score (its BCE head at 54ea036, when this check chose the kNN
+score; since then kNN plus the distance term) against a k-nearest-neighbour distance in its own
+window embeddings, per detector seed and for the 3-seed average, on one cell's dev-split test rollouts.
 
     python scripts/embedding_knn_check.py can        # FGBENCH_CACHE holding the dev rollouts and fits
 
@@ -15,34 +16,24 @@ import sys
 
 import numpy as np
 import torch
-from sklearn.metrics import roc_auc_score
 
-from fgbench.profile import PROFILES
-from fgbench.protocols.common import MIN_CLASS_COUNT, calibrated_detector, collect_sets
+from fgbench.protocols.common import calibrated_detector
+from offline_check import OfflineCheck  # scripts/offline_check.py
 
 K = 5
 
 
 def main(task: str, split: str = "dev") -> None:
-    profile = PROFILES.get("default").with_overrides(split=split)
-    profile.apply_sim()
-    sets = collect_sets(task, "low_dim", profile, workers=1)
-    failed = np.array([not r.success for r in sets.test])
-    conditions = list(dict.fromkeys(r.condition for r in sets.test))
+    check = OfflineCheck(task, split)
+    profile, sets = check.profile, check.sets
 
     def report(name: str, per_step: list[np.ndarray]) -> None:
-        score = np.array([s.max() for s in per_step])
-        within = []
-        for c in conditions:
-            i = [k for k, r in enumerate(sets.test) if r.condition == c]
-            if min(failed[i].sum(), len(i) - failed[i].sum()) >= MIN_CLASS_COUNT:
-                within.append(roc_auc_score(failed[i], score[i]))
-        print(f"{name:24s} all {roc_auc_score(failed, score):.3f}  within {np.mean(within):.3f} ({len(within)} pools)",
-              flush=True)
+        pooled, within, pools = check.auroc(per_step)
+        print(f"{name:24s} all {pooled:.3f}  within {within:.3f} ({pools} pools)", flush=True)
 
     torch.set_num_threads(1)
     train = [r for r in sets.train if r.success]
-    per_seed = {"bce": [], "knn": []}
+    per_seed = {"own": [], "knn": []}
     for seed in range(profile.detector_seeds):
         det = calibrated_detector("failguard_plus", seed, sets, profile, task, "low_dim").detector
         bank = np.concatenate([det.embeddings(r)[0] for r in train])[::2]
@@ -53,7 +44,7 @@ def main(task: str, split: str = "dev") -> None:
             return 1 - np.sort(e @ bank.T, axis=1)[:, -K:].mean(1)
 
         test = [det.embeddings(r) for r in sets.test]
-        per_seed["bce"].append([s for _, s in test])
+        per_seed["own"].append([s for _, s in test])
         per_seed["knn"].append([knn(e) for e, _ in test])
         for name, scores in per_seed.items():
             report(f"seed {seed} {name}", scores[-1])

@@ -21,11 +21,10 @@ import sys
 import numpy as np
 import torch
 from sklearn.covariance import LedoitWolf
-from sklearn.metrics import roc_auc_score
 from sklearn.neighbors import NearestNeighbors
 
-from fgbench.profile import PROFILES
-from fgbench.protocols.common import MIN_CLASS_COUNT, calibrated_detector, collect_sets
+from fgbench.protocols.common import calibrated_detector
+from offline_check import OfflineCheck  # scripts/offline_check.py
 
 K, FOLDS = 5, 5
 WEIGHTS = (0.25, 0.5, 1.0, 2.0, 1e6)  # 1e6: the raw distance alone
@@ -45,20 +44,9 @@ def raw_distances(train_x: list[np.ndarray]):
 
 
 def main(task: str, split: str = "dev") -> None:
-    profile = PROFILES.get("default").with_overrides(split=split)
-    profile.apply_sim()
-    sets = collect_sets(task, "low_dim", profile, workers=1)
-    failed = np.array([not r.success for r in sets.test])
-    conditions = list(dict.fromkeys(r.condition for r in sets.test))
-
-    def auroc(per_step: list[np.ndarray]) -> tuple[float, float]:
-        score = np.array([s.max() for s in per_step])
-        within = []
-        for c in conditions:
-            i = [k for k, r in enumerate(sets.test) if r.condition == c]
-            if min(failed[i].sum(), len(i) - failed[i].sum()) >= MIN_CLASS_COUNT:
-                within.append(roc_auc_score(failed[i], score[i]))
-        return roc_auc_score(failed, score), float(np.mean(within))
+    check = OfflineCheck(task, split)
+    profile, sets = check.profile, check.sets
+    auroc = lambda per_step: check.auroc(per_step)[:2]  # noqa: E731
 
     torch.set_num_threads(1)
     train = [r for r in sets.train if r.success]
