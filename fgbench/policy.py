@@ -12,6 +12,14 @@ Two policy classes (`PolicyConfig.policy_class`), both over the same inputs:
             start and every `seq_len` steps, so a rollout sees the state lengths it was trained on.
             The decoder is a linear head on h (robomimic's default actor has no hidden layers).
 
+Action chunks (`PolicyConfig.action_chunk` = k > 1), ACT's chunking (Zhao et al., RSS 2023): the
+deterministic head predicts the next k actions from h, trained on the demos' next k actions (the
+episode's last action repeated past its end, as robomimic pads its windows). The policy still
+runs every step; the action it executes is ACT's temporal ensemble, the mean of the predictions
+made for this step over the last k steps, weighted exp(chunk_decay x age) (ACT's w_i = exp(-m i)
+with i = 0 the oldest). So a is no longer a function of h_t alone: the features (h_t, a_t) hold
+the executed action, and decode(h) is the step's own first prediction.
+
 Inputs:
 low_dim: robomimic's low-dim keys, standardised with the demos' statistics.
 image:   per camera a small conv trunk with spatial softmax (keypoints), concatenated with the
@@ -77,6 +85,8 @@ class PolicyConfig:
     # bc_rnn only: LSTM layers, and the training windows' length = the run-time reset interval
     rnn_layers: int = 2
     seq_len: int = 10
+    action_chunk: int = 1  # k: actions predicted per step; k > 1 executes ACT's temporal ensemble
+    chunk_decay: float = 0.01  # ACT's m: a prediction's weight grows as exp(m x its age in steps)
 
     def __post_init__(self):
         if self.policy_class not in POLICY_CLASSES:
@@ -88,6 +98,8 @@ class PolicyConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < (0 if name == "select_every" else 1):
                 raise FgbenchError(f"{name} must be an integer >= {0 if name == 'select_every' else 1} (got {value!r})")
+        if not isinstance(self.action_chunk, int) or self.action_chunk < 1:
+            raise FgbenchError(f"action_chunk must be an integer >= 1 (1: no chunking; got {self.action_chunk!r})")
 
     def hashed(self) -> dict:
         """What cache keys hash: every field, except the ones added after policies were cached
@@ -101,6 +113,8 @@ class PolicyConfig:
             del d["select_every"], d["select_candidates"], d["select_rollouts"]
         if self.policy_class == "bc":
             del d["policy_class"], d["rnn_layers"], d["seq_len"]
+        if self.action_chunk == 1:
+            del d["action_chunk"], d["chunk_decay"]
         return d
 
     @property
@@ -169,9 +183,11 @@ class BCPolicy(nn.Module):
         self.trunks = nn.ModuleDict({k: ConvTrunk(config.conv_channels) for k in config.image_keys})
         in_dim = low_dim + sum(t.out_dim for t in self.trunks.values())
         self.encoder = mlp([in_dim, *config.encoder_sizes, config.hidden_dim], final_act=True)
-        self.decoder = mlp([config.hidden_dim, *config.decoder_sizes, config.action_dim], final_act=False)
+        self.decoder = mlp([config.hidden_dim, *config.decoder_sizes, config.action_chunk * config.action_dim],
+                           final_act=False)
         aux_dim = sum(obs_dims[k] for k in config.aux_keys)
         self.aux_head = nn.Linear(in_dim, aux_dim) if config.aux_keys else None
+        self.reset()
 
     def _standardise(self, obs: dict[str, torch.Tensor], key: str) -> torch.Tensor:
         return (obs[key].float() - getattr(self, f"mean_{key}")) / getattr(self, f"std_{key}")
@@ -190,40 +206,76 @@ class BCPolicy(nn.Module):
         return self.encoder(self._inputs(obs))
 
     def decode(self, h: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.decoder(h))
+        """h (..., K) -> the action (..., A) this step predicts for itself (see `executed` for chunks)."""
+        return self._chunk(h)[..., 0, :]
+
+    def _chunk(self, h: torch.Tensor) -> torch.Tensor:
+        """The deterministic head's predictions for this step and the next k - 1: (..., k, A)."""
+        return torch.tanh(self.decoder(h)).unflatten(-1, (self.config.action_chunk, self.config.action_dim))
+
+    def executed(self, h: torch.Tensor) -> torch.Tensor:
+        """One episode's h (T, K), from its first step -> the actions (T, A) the policy executes:
+        decode(h), or with chunks the temporal ensemble of the predictions made for each step."""
+        if self.config.action_chunk == 1:
+            return self.decode(h)
+        chunks = self._chunk(h)
+        total, weight = torch.zeros_like(chunks[:, 0]), torch.zeros(len(chunks), 1)
+        for age in range(min(self.config.action_chunk, len(chunks))):  # chunks[t - age] predicted step t
+            w = float(np.exp(self.config.chunk_decay * age))
+            total[age:] += w * chunks[:len(chunks) - age, age]
+            weight[age:] += w
+        return total / weight
 
     def forward(self, obs):
         return self.decode(self.encode(obs))
 
-    def losses(self, obs: dict[str, torch.Tensor], actions: torch.Tensor, reduction: str = "mean") -> dict:
-        """Training losses: `action` (MSE) and, with aux_keys, `aux` (MSE of the standardised
-        privileged state predicted by the auxiliary head; obs must then hold the aux keys)."""
+    def _action_losses(self, h: torch.Tensor, actions: torch.Tensor) -> dict:
+        """Means over the batch. `action`: the MSE of decode(h), comparable between configs; with
+        chunks (actions then (..., k, A)) also `chunk`, the MSE over the whole chunk, which is
+        what they train on."""
+        if self.config.action_chunk == 1:
+            return {"action": F.mse_loss(self.decode(h), actions)}
+        chunk = self._chunk(h)
+        return {"action": F.mse_loss(chunk[..., 0, :], actions[..., 0, :]), "chunk": F.mse_loss(chunk, actions)}
+
+    def losses(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> dict:
+        """Training losses: the action losses (`_action_losses`) and, with aux_keys, `aux` (MSE of
+        the standardised privileged state predicted by the auxiliary head; obs must then hold the
+        aux keys)."""
         inputs = self._inputs(obs)
-        out = {"action": F.mse_loss(self.decode(self.encoder(inputs)), actions, reduction=reduction)}
+        out = self._action_losses(self.encoder(inputs), actions)
         if self.aux_head is not None:
-            out["aux"] = self._aux_loss(obs, inputs, reduction)
+            out["aux"] = self._aux_loss(obs, inputs)
         return out
 
-    def _aux_loss(self, obs, inputs, reduction):
+    def _aux_loss(self, obs, inputs):
         target = torch.cat([self._standardise(obs, k) for k in self.config.aux_keys], dim=-1)
-        return F.mse_loss(self.aux_head(inputs), target, reduction=reduction)
+        return F.mse_loss(self.aux_head(inputs), target)
 
     def reset(self) -> None:
-        """A new episode starts (the MLP keeps no state)."""
+        """A new episode starts (the MLP keeps no state but, with chunks, the last k - 1 steps' h)."""
+        self._recent_h: list[torch.Tensor] = []
+
+    def _act_from(self, h: torch.Tensor) -> np.ndarray:
+        """The action to execute after this step's h (K,): `executed` over the steps so far."""
+        if self.config.action_chunk == 1:
+            return self.decode(h).numpy().astype(np.float64)
+        self._recent_h = [*self._recent_h[-(self.config.action_chunk - 1):], h]
+        return self.executed(torch.stack(self._recent_h))[-1].numpy().astype(np.float64)
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """One step: numpy obs -> (action, h)."""
         batch = {k: torch.as_tensor(np.asarray(obs[k]))[None] for k in (*self.config.obs_keys, *self.config.image_keys)}
-        h = self.encode(batch)
-        return self.decode(h)[0].numpy().astype(np.float64), h[0].numpy()
+        h = self.encode(batch)[0]
+        return self._act_from(h), h.numpy()
 
     @torch.no_grad()
     def episode_features(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(h, a) of every step of one episode, obs: key -> (T, ...): what `act` gives step by
         step from `reset` (up to float summation order), in one batched pass."""
         h = self.encode(obs)
-        return h, self.decode(h)
+        return h, self.executed(h)
 
     @property
     def feature_dim(self) -> int:
@@ -275,16 +327,17 @@ class BCRNNPolicy(BCPolicy):
         """One step from a zero state, per batch row (B, ...) -> (B, K): what h is at an episode's first step."""
         return self.encode_sequence({k: v[:, None] for k, v in obs.items()})[0][:, 0]
 
-    def losses(self, obs: dict[str, torch.Tensor], actions: torch.Tensor, reduction: str = "mean") -> dict:
-        """Training losses on windows: obs key -> (B, T, ...), actions (B, T, A), each window from a zero state."""
+    def losses(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> dict:
+        """Training losses on windows: obs key -> (B, T, ...), actions (B, T, [k,] A), each window from a zero state."""
         inputs = self._sequence_inputs(obs)
         h, _ = self.rnn(self.encoder(inputs))
-        out = {"action": F.mse_loss(self.decode(h), actions, reduction=reduction)}
+        out = self._action_losses(h, actions)
         if self.aux_head is not None:
-            out["aux"] = self._aux_loss(obs, inputs, reduction)
+            out["aux"] = self._aux_loss(obs, inputs)
         return out
 
     def reset(self) -> None:
+        super().reset()
         self._state, self._steps = None, 0
 
     @torch.no_grad()
@@ -296,14 +349,14 @@ class BCRNNPolicy(BCPolicy):
         h, self._state = self.encode_sequence(batch, self._state)
         self._steps += 1
         h = h[0, 0]
-        return self.decode(h).numpy().astype(np.float64), h.numpy()
+        return self._act_from(h), h.numpy()
 
     @torch.no_grad()
     def episode_features(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         length = next(iter(obs.values())).shape[0]
         h = self.encode_sequence(_episode_windows(obs, self.config.seq_len))[0].reshape(-1, self.config.hidden_dim)
         h = h[:length]
-        return h, self.decode(h)
+        return h, self.executed(h)
 
 
 POLICY_CLASSES = {"bc": BCPolicy, "bc_rnn": BCRNNPolicy}
@@ -400,11 +453,10 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
     data = {k: torch.as_tensor(_stack(train, k)) for k in keys}
     actions = torch.as_tensor(np.concatenate([ep.actions for ep in train]), dtype=torch.float32)
     windows = config.policy_class == "bc_rnn"
-    if windows:
-        # the last index of each step's episode: a window starting near the end is padded with it
-        lengths = [len(ep.actions) for ep in train]
-        episode_end = torch.as_tensor(np.repeat(np.cumsum(lengths) - 1, lengths))
-        offsets = torch.arange(config.seq_len)
+    # the last index of each step's episode: windows and chunks that run past it are padded with it
+    lengths = [len(ep.actions) for ep in train]
+    episode_end = torch.as_tensor(np.repeat(np.cumsum(lengths) - 1, lengths))
+    offsets, chunk_offsets = torch.arange(config.seq_len), torch.arange(config.action_chunk)
     vdata, vactions = _validation_split(valid, keys, config) if valid else (None, None)
     opt = torch.optim.Adam(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.steps) \
@@ -419,12 +471,16 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
         if windows:  # (B, seq_len): windows starting at the sampled steps
             idx = torch.minimum(idx[:, None] + offsets, episode_end[idx][:, None])
         batch = {k: data[k][idx] for k in keys}
+        targets = actions[idx] if config.action_chunk == 1 else \
+            actions[torch.minimum(idx[..., None] + chunk_offsets, episode_end[idx][..., None])]
         if config.shift_augment:
             for k in config.image_keys:
                 frames = batch[k].flatten(0, idx.dim() - 1)  # every frame shifted on its own
                 batch[k] = _random_shift(frames, config.shift_augment, gen).view(batch[k].shape)
-        losses = policy.losses(batch, actions[idx])
-        loss = losses["action"] + config.aux_weight * losses["aux"] if "aux" in losses else losses["action"]
+        losses = policy.losses(batch, targets)
+        loss = losses["chunk"] if config.action_chunk > 1 else losses["action"]
+        if "aux" in losses:
+            loss = loss + config.aux_weight * losses["aux"]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -453,7 +509,7 @@ def _train(config: PolicyConfig, train: list[Episode], valid: list[Episode], log
 def _validation_split(valid: list[Episode], keys: tuple[str, ...], config: PolicyConfig):
     """The validation episodes as the policy meets them: every step (bc), or each episode cut into
     the consecutive windows a rollout resets between (bc_rnn; the last one padded)."""
-    actions = [torch.as_tensor(ep.actions, dtype=torch.float32) for ep in valid]
+    actions = [_chunk_targets(torch.as_tensor(ep.actions, dtype=torch.float32), config.action_chunk) for ep in valid]
     if config.policy_class == "bc":
         return {k: torch.as_tensor(_stack(valid, k)) for k in keys}, torch.cat(actions)
     cut = [_episode_windows({**{k: ep.obs[k] for k in keys}, "_actions": a}, config.seq_len)
@@ -462,17 +518,26 @@ def _validation_split(valid: list[Episode], keys: tuple[str, ...], config: Polic
     return data, torch.cat([c["_actions"] for c in cut])
 
 
+def _chunk_targets(actions: torch.Tensor, k: int) -> torch.Tensor:
+    """One episode's actions (T, A) -> each step's next k (T, k, A), the last repeated past the
+    end; k = 1: the actions themselves."""
+    if k == 1:
+        return actions
+    idx = torch.clamp(torch.arange(len(actions))[:, None] + torch.arange(k), max=len(actions) - 1)
+    return actions[idx]
+
+
 @torch.no_grad()
 def _eval_losses(policy: BCPolicy, data, actions, batch: int = 1024) -> dict[str, float]:
-    """Mean per-element losses over a whole split (validation); `batch` counts steps."""
+    """Mean losses over a whole split (validation): each batch's means, weighted by its size
+    (every sample, a step or a window, has the same number of elements); `batch` counts steps."""
     policy.eval()
     totals: dict[str, float] = {}
-    batch = max(1, batch // (actions.shape[1] if actions.dim() == 3 else 1))
+    batch = max(1, batch // (actions.shape[1] if policy.config.policy_class == "bc_rnn" else 1))
     for i in range(0, len(actions), batch):
-        losses = policy.losses({k: v[i:i + batch] for k, v in data.items()}, actions[i:i + batch], reduction="sum")
+        part = actions[i:i + batch]
+        losses = policy.losses({k: v[i:i + batch] for k, v in data.items()}, part)
         for name, value in losses.items():
-            totals[name] = totals.get(name, 0.0) + value.item()
+            totals[name] = totals.get(name, 0.0) + value.item() * len(part)
     policy.train()
-    aux_dim = sum(policy.obs_dims[k] for k in policy.config.aux_keys)
-    sizes = {"action": actions.shape[-1], "aux": aux_dim}
-    return {name: total / (actions.shape[:-1].numel() * sizes[name]) for name, total in totals.items()}
+    return {name: total / len(actions) for name, total in totals.items()}
