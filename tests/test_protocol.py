@@ -99,7 +99,20 @@ def test_pools_and_the_insufficient_flag():
     assert MIN_CLASS_COUNT == 20
 
 
-def test_smoke_run_end_to_end(tmp_path, monkeypatch):
+@pytest.fixture
+def two_torch_threads():
+    """The smoke profile's tiny policies succeed or fail by the floats of their training, which
+    depend on torch's thread count (OMP_NUM_THREADS=1 made policy 1 succeed 0/8 train rollouts):
+    pin the count these expectations hold for, whatever the machine or the environment says."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_smoke_run_end_to_end(tmp_path, monkeypatch, two_torch_threads):
     """`fgbench run --task lift --profile smoke` from an empty cache writes every metric row."""
     from typer.testing import CliRunner
 
