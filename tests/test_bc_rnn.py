@@ -1,5 +1,6 @@
 """BC-RNN (fgbench.policy.BCRNNPolicy): its state at run time, its training, its rollouts."""
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -114,10 +115,15 @@ def test_image_bc_rnn_streams_like_its_batched_pass(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def rnn_rollouts(tmp_path_factory):
+def lift_demos(tmp_path_factory):
     path, _ = generate_demos(DemoConfig("lift", n=3), workers=1, out=tmp_path_factory.mktemp("demos") / "lift.hdf5")
-    config = _tiny(steps=60, batch_size=16)
-    result = train_policy(config, load_demos(path, KEYS, "train"), load_demos(path, KEYS, "valid"))
+    return path
+
+
+@pytest.fixture(scope="module", params=[1, 4], ids=["one_action", "chunks_of_4"])
+def rnn_rollouts(request, lift_demos, tmp_path_factory):
+    config = _tiny(steps=60, batch_size=16, action_chunk=request.param)
+    result = train_policy(config, load_demos(lift_demos, KEYS, "train"), load_demos(lift_demos, KEYS, "valid"))
     policy_path = result.policy.save(tmp_path_factory.mktemp("rnn") / "lift-rnn.pt")
     rollouts = CollectConfig("lift", n=2, seed=3, horizon=13, record_frames=False)
     out = tmp_path_factory.mktemp("rnn-rollouts")
@@ -125,14 +131,18 @@ def rnn_rollouts(tmp_path_factory):
 
 
 def test_a_tiny_bc_rnn_rolls_out_and_its_stored_features_are_its_state(rnn_rollouts, tmp_path):
+    """Also with action chunks (fgbench.policy, `action_chunk`): a is then the executed ensemble."""
     policy_path, config, path = rnn_rollouts
     policy = load_policy(policy_path)
     rollouts = load_rollouts(path, with_frames=False)
-    for rollout in rollouts:
+    with h5py.File(path) as f:
+        executed = [f["data"][demo]["actions"][()] for demo in sorted(f["data"])]
+    for rollout, actions in zip(rollouts, executed, strict=True):
         assert len(rollout) == 13
         h, a = policy.episode_features({k: torch.as_tensor(v) for k, v in rollout.obs.items()})
         np.testing.assert_allclose(rollout.features[:, :16], h.numpy(), atol=1e-5)
         np.testing.assert_allclose(rollout.features[:, 16:], a.numpy(), atol=1e-5)
+        np.testing.assert_allclose(actions, a.numpy(), atol=1e-5)  # no disturbance: a is what ran
     # two workers (each policy reset per episode) give the same file byte for byte
     again = collect(policy_path, config, workers=2, out=tmp_path / "b.hdf5")
     assert again.read_bytes() == path.read_bytes()

@@ -1,20 +1,17 @@
-"""Action chunks (fgbench.policy, `action_chunk`): ACT's chunking with temporal ensembling."""
+"""Action chunks (fgbench.policy, `action_chunk`): ACT's chunking with temporal ensembling. A chunked
+BC-RNN's rollouts are checked in tests/test_bc_rnn.py."""
 
 import math
 
-import h5py
 import numpy as np
 import pytest
 import torch
 
 from fgbench import cache
-from fgbench.data import load_rollouts
-from fgbench.demos import DemoConfig, generate_demos, load_demos
 from fgbench.errors import FgbenchError
 from fgbench.hdf5io import Episode
 from fgbench.pipeline import policy_config
 from fgbench.policy import POLICY_CLASSES, _chunk_targets, load_policy, train_policy
-from fgbench.rollout import CollectConfig, collect
 
 DIMS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
 KEYS = list(DIMS)
@@ -127,29 +124,3 @@ def test_head_config_keys_and_their_errors(tmp_path):
     assert loaded.config.action_chunk == 3
     obs = _episode(np.random.default_rng(3), 6)
     np.testing.assert_array_equal(_stream(loaded, obs)[0], _stream(policy, obs)[0])
-
-
-@pytest.fixture(scope="module")
-def chunked_rollouts(tmp_path_factory):
-    path, _ = generate_demos(DemoConfig("lift", n=3), workers=1, out=tmp_path_factory.mktemp("demos") / "lift.hdf5")
-    config = _config("bc_rnn", action_chunk=4, steps=60, batch_size=16)
-    result = train_policy(config, load_demos(path, KEYS, "train"), load_demos(path, KEYS, "valid"))
-    policy_path = result.policy.save(tmp_path_factory.mktemp("chunked") / "lift-chunked.pt")
-    rollouts = CollectConfig("lift", n=2, seed=3, horizon=13, record_frames=False)
-    out = tmp_path_factory.mktemp("chunked-rollouts")
-    return policy_path, rollouts, collect(policy_path, rollouts, workers=1, out=out / "a.hdf5")
-
-
-def test_a_chunked_bc_rnn_rolls_out_and_stores_its_state_and_executed_actions(chunked_rollouts, tmp_path):
-    policy_path, config, path = chunked_rollouts
-    policy = load_policy(policy_path)
-    with h5py.File(path) as f:
-        executed = [f["data"][demo]["actions"][()] for demo in sorted(f["data"])]
-    for rollout, actions in zip(load_rollouts(path, with_frames=False), executed, strict=True):
-        assert len(rollout) == 13
-        h, a = policy.episode_features({k: torch.as_tensor(v) for k, v in rollout.obs.items()})
-        np.testing.assert_allclose(rollout.features[:, :16], h.numpy(), atol=1e-5)
-        np.testing.assert_allclose(rollout.features[:, 16:], a.numpy(), atol=1e-5)
-        np.testing.assert_allclose(actions, a.numpy(), atol=1e-5)  # no disturbance: a is what ran
-    again = collect(policy_path, config, workers=2, out=tmp_path / "b.hdf5")
-    assert again.read_bytes() == path.read_bytes()
