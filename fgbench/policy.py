@@ -218,7 +218,10 @@ class BCPolicy(nn.Module):
         decode(h), or with chunks the temporal ensemble of the predictions made for each step."""
         if self.config.action_chunk == 1:
             return self.decode(h)
-        chunks = self._chunk(h)
+        return self._ensemble(self._chunk(h))
+
+    def _ensemble(self, chunks: torch.Tensor) -> torch.Tensor:
+        """Consecutive steps' chunks (T, k, A), from an episode's first step -> each step's action (T, A)."""
         total, weight = torch.zeros_like(chunks[:, 0]), torch.zeros(len(chunks), 1)
         for age in range(min(self.config.action_chunk, len(chunks))):  # chunks[t - age] predicted step t
             w = float(np.exp(self.config.chunk_decay * age))
@@ -253,15 +256,15 @@ class BCPolicy(nn.Module):
         return F.mse_loss(self.aux_head(inputs), target)
 
     def reset(self) -> None:
-        """A new episode starts (the MLP keeps no state but, with chunks, the last k - 1 steps' h)."""
-        self._recent_h: list[torch.Tensor] = []
+        """A new episode starts (the MLP keeps no state but, with chunks, the last k steps' chunks)."""
+        self._recent_chunks: list[torch.Tensor] = []
 
     def _act_from(self, h: torch.Tensor) -> np.ndarray:
         """The action to execute after this step's h (K,): `executed` over the steps so far."""
         if self.config.action_chunk == 1:
             return self.decode(h).numpy().astype(np.float64)
-        self._recent_h = [*self._recent_h[-(self.config.action_chunk - 1):], h]
-        return self.executed(torch.stack(self._recent_h))[-1].numpy().astype(np.float64)
+        self._recent_chunks = [*self._recent_chunks[-(self.config.action_chunk - 1):], self._chunk(h)]
+        return self._ensemble(torch.stack(self._recent_chunks))[-1].numpy().astype(np.float64)
 
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
