@@ -1,8 +1,9 @@
 """In-memory rollouts: what every detector and protocol consumes.
 
 A `Rollout` is one episode: per-step policy features f_t = [h_t, a_t], the raw observations the
-policy saw, the detector camera's frames, its outcome, and the typed facts a detector or protocol
-may read (`action_dim`, `condition`, `disturbance_start`, `seed`). Everything else the rollout file
+policy saw, the detector camera's frames, a chunked policy's action chunks, its outcome, and the
+typed facts a detector or protocol may read (`action_dim`, `gripper_dims`, `condition`,
+`disturbance_start`, `seed`). Everything else the rollout file
 recorded about the episode is in `meta`, which is provenance, not part of the detector contract.
 Rollout files (robomimic-layout HDF5) load into these.
 """
@@ -25,6 +26,7 @@ class Frame:
     features: np.ndarray | None = None  # (K + A,) float32: policy hidden state and action
     obs: dict[str, np.ndarray] = field(default_factory=dict)  # low-dim observations by robomimic key
     image: np.ndarray | None = None  # (H, W, 3) uint8 frame of the task's detector camera
+    action_chunk: np.ndarray | None = None  # (k, A): the actions a chunked policy predicted at t for t..t+k-1
 
 
 @dataclass
@@ -38,9 +40,13 @@ class Rollout:
     condition: str = IN_DOMAIN  # the test condition it was collected under: "<variant>[+<disturbance>]"
     disturbance_start: int | None = None  # step at which an injected disturbance began, if any
     seed: int | None = None  # the episode's environment seed
+    # (T, k, A) float32: each step's action chunk, if the policy predicts k > 1 actions per step
+    action_chunks: np.ndarray | None = None
+    gripper_dims: tuple[int, ...] | None = None  # the action dims that command grippers (None: not recorded)
     meta: dict = field(default_factory=dict)  # the rest of what the rollout file recorded (task, variant, ...)
 
-    TYPED = ("action_dim", "condition", "disturbance_start", "seed")  # not allowed in meta: one place each
+    # not allowed in meta: one place each
+    TYPED = ("action_dim", "condition", "disturbance_start", "seed", "gripper_dims")
 
     def __post_init__(self) -> None:
         self.features = np.asarray(self.features, dtype=np.float32)
@@ -57,6 +63,12 @@ class Rollout:
                 raise ValueError(f"obs[{key!r}] has {len(value)} steps, features have {len(self)}")
         if self.frames is not None and len(self.frames) != len(self):
             raise ValueError(f"frames have {len(self.frames)} steps, features have {len(self)}")
+        if self.action_chunks is not None:
+            self.action_chunks = np.asarray(self.action_chunks, dtype=np.float32)
+            shape = self.action_chunks.shape
+            if len(shape) != 3 or shape[0] != len(self) or shape[2] != self.action_dim:
+                raise ValueError(f"action_chunks must be (T, k, A) = ({len(self)}, k, {self.action_dim}), "
+                                 f"got shape {shape}")
 
     def __len__(self) -> int:
         return int(self.features.shape[0])
@@ -76,6 +88,7 @@ class Rollout:
             features=self.features[t],
             obs={k: v[t] for k, v in self.obs.items()},
             image=None if self.frames is None else self.frames[t],
+            action_chunk=None if self.action_chunks is None else self.action_chunks[t],
         )
 
     def frames_iter(self):
@@ -88,7 +101,7 @@ def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:
     outcome, metadata). Reads HDF5 only: no simulator or policy is imported."""
     from fgbench.hdf5io import read_dataset
 
-    extra = ("features", "success", "frames") if with_frames else ("features", "success")
+    extra = ("features", "success", "action_chunks") + (("frames",) if with_frames else ())
     out = []
     for ep in read_dataset(path, extra_keys=extra):
         first = int(ep.attrs.get("first_success_step", -1))
@@ -98,6 +111,8 @@ def load_rollouts(path: str | Path, with_frames: bool = True) -> list[Rollout]:
             success=bool(ep.attrs["success"]),
             obs={k: v for k, v in ep.obs.items() if not k.endswith("_image")},
             frames=ep.extra.get("frames"),
+            action_chunks=ep.extra.get("action_chunks"),
+            gripper_dims=tuple(int(d) for d in ep.attrs["gripper_dims"]) if "gripper_dims" in ep.attrs else None,
             first_success_step=None if first < 0 else first,
             action_dim=int(ep.attrs["action_dim"]),
             condition=str(ep.attrs["condition"]),

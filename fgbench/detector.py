@@ -43,7 +43,8 @@ from fgbench.registry import Registry
 if TYPE_CHECKING:
     from fgbench.figures import FigureContext, FigureEntry
 
-Consumes = Literal["features", "low_dim", "images"]
+Consumes = Literal["features", "low_dim", "images", "action_chunks"]
+CONSUMES: tuple[str, ...] = ("features", "low_dim", "images", "action_chunks")
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,8 @@ class Traits:
 class Detector(abc.ABC):
     #: set by @register_detector
     name: ClassVar[str] = ""
-    #: what `step` reads from a Frame: policy features [h, a], raw low-dim obs, or camera images
+    #: what `step` reads from a Frame: policy features [h, a], raw low-dim obs, camera images, or
+    #: the action chunks of a policy that predicts several actions per step
     consumes: ClassVar[Consumes] = "features"
     #: needs pretrained weights (CLIP, SAM) that may be absent on a machine
     needs_pretrained_weights: ClassVar[bool] = False

@@ -253,6 +253,19 @@ class TaskEnv:
         return None
 
     @property
+    def gripper_dims(self) -> tuple[int, ...]:
+        """The action dims that command grippers (robosuite's split of each robot's action, robots
+        in order): what a detector comparing arm motions leaves out."""
+        dims, start = [], 0
+        for robot in self.env.robots:
+            cc = robot.composite_controller
+            for part in cc.grippers:
+                begin, end = cc._action_split_indexes[part]
+                dims += range(start + begin, start + end)
+            start += robot.action_dim
+        return tuple(dims)
+
+    @property
     def sim_path(self) -> str:
         """The control-step path this environment takes: "fast" or "reference"."""
         return "reference" if self._fast is None else "fast"

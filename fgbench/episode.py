@@ -33,6 +33,8 @@ class EpisodeEnv(Protocol):
 class EpisodePolicy(Protocol):
     def reset(self) -> None: ...  # a new episode: a recurrent policy's state starts from zero
     def act(self, obs: dict) -> tuple[np.ndarray, np.ndarray]: ...  # -> (action, h)
+    @property
+    def last_chunk(self) -> np.ndarray | None: ...  # the action chunk (k, A) act just predicted, if any
 
 
 def noise_rng(seed: int) -> np.random.Generator:

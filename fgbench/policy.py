@@ -259,6 +259,12 @@ class BCPolicy(nn.Module):
         """A new episode starts (the MLP keeps no state but, with chunks, the last k steps' chunks)."""
         self._recent_chunks: list[torch.Tensor] = []
 
+    @property
+    def last_chunk(self) -> np.ndarray | None:
+        """The chunk (k, A) the last `act` predicted, before the ensemble; None without chunks
+        (or before the first step). Rollouts record it for detectors that compare chunks (STAC)."""
+        return self._recent_chunks[-1].numpy() if self._recent_chunks else None
+
     def _act_from(self, h: torch.Tensor) -> np.ndarray:
         """The action to execute after this step's h (K,): `executed` over the steps so far."""
         if self.config.action_chunk == 1:

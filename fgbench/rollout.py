@@ -1,8 +1,9 @@
 """Roll a policy out and record what detectors consume, as robomimic-layout HDF5.
 
 Per step: the policy's observations, features f_t = [h_t, a_t] (float32), action, reward, MuJoCo
-state, success-so-far and the detector camera's frame. Per rollout: final success, time of first
-success, variant, seed and the policy checkpoint's hash.
+state, success-so-far, the detector camera's frame and, from a chunked policy, the chunk it
+predicted (`action_chunks`, with the `gripper_dims` attribute). Per rollout: final success, time
+of first success, variant, seed and the policy checkpoint's hash.
 
 By default a rollout runs to the task horizon even after success (`fixed_length`), so successes
 and failures are equally long and episode length carries no label information.
@@ -86,7 +87,7 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
     disturbance = env.spec.disturbance(config.disturbance) if config.disturbance else None
     keys = list(policy.config.obs_keys) + list(policy.config.image_keys)
     record = {k: [] for k in keys}
-    frames, feats, actions, rewards, states, succ = [], [], [], [], [], []
+    frames, feats, chunks, actions, rewards, states, succ = [], [], [], [], [], [], []
     first_success = None
 
     def record_step(t, obs, action, h):
@@ -96,6 +97,8 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
         if config.record_frames:
             frames.append(env.frame())
         feats.append(np.concatenate([h, action]).astype(np.float32))  # the policy's own action
+        if policy.last_chunk is not None:
+            chunks.append(policy.last_chunk.astype(np.float32))
 
     def record_outcome(t, executed, reward, success):
         nonlocal first_success
@@ -113,6 +116,9 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
     extra = {"features": np.stack(feats), "success": np.array(succ)}
     if config.record_frames:
         extra["frames"] = np.stack(frames)
+    if chunks:  # only chunked policies: every other rollout file keeps its bytes
+        extra["action_chunks"] = np.stack(chunks)
+    chunk_attrs = {"gripper_dims": np.array(env.gripper_dims, dtype=np.int64)} if chunks else {}
     return Episode(
         obs={k: np.stack(v) for k, v in record.items()},
         actions=np.stack(actions),
@@ -134,6 +140,7 @@ def run_policy_episode(job: tuple[str, str, CollectConfig, int]) -> Episode:
             "policy_hash": policy_hash,
             "sim": env.sim_path,  # the path taken: "reference" where the fast step does not apply
             "seconds": time.perf_counter() - start,
+            **chunk_attrs,
         },
     )
 

@@ -6,7 +6,7 @@
         check_detector(MyDetector, window=8)   # keyword arguments: the detector's config
 
 `check_detector` fits the detector on synthetic rollouts (random-walk features [h, a], low-dim
-observations and small camera frames; failures jump halfway) the way the detection protocol does,
+observations, small camera frames and action chunks; failures jump halfway) the way the detection protocol does,
 and checks the contract of `fgbench.detector`:
 
   config     `__init__` keeps the seed and config (`**config` passed on to Detector.__init__) and
@@ -31,7 +31,7 @@ from dataclasses import fields, replace
 import numpy as np
 
 from fgbench.data import Rollout
-from fgbench.detector import Detector, Traits, get_detector
+from fgbench.detector import CONSUMES, Detector, Traits, get_detector
 from fgbench.errors import FgbenchError
 
 CHECKS = ("config", "unfitted", "fit", "finite", "streaming", "causal", "seeded", "pickles")
@@ -42,12 +42,15 @@ class ConformanceError(AssertionError):
 
 
 def synthetic_rollouts(n: int, *, fail_every: int = 0, steps: int = 24, hidden_dim: int = 4, action_dim: int = 2,
-                       image_size: int = 32, frames: bool = True, seed: int = 0) -> list[Rollout]:
+                       image_size: int = 32, frames: bool = True, seed: int = 0, chunk: int = 4) -> list[Rollout]:
     """`n` episodes of `steps` steps: a random walk in features [h, a] (hidden_dim + action_dim),
-    two low-dim observation keys derived from it, and, with `frames`, camera frames of a grey
-    square that moves with it. Every `fail_every`-th rollout (0: none) fails: from halfway its
-    features jump by 3 in every dimension and a bright patch appears in its frames."""
+    two low-dim observation keys derived from it, with `frames` camera frames of a grey square
+    that moves with it, and action chunks (`chunk` steps ahead: the walk's coming actions plus a
+    little noise; the last action dim stands for a gripper). Every `fail_every`-th rollout (0:
+    none) fails: from halfway its features jump by 3 in every dimension, a bright patch appears in
+    its frames and its chunks stop agreeing with each other."""
     rng = np.random.default_rng(seed)
+    chunk_rng = np.random.default_rng([seed, 1])  # its own stream: the other inputs are as before chunks
     out = []
     for i in range(n):
         fail = fail_every > 0 and i % fail_every == 0
@@ -64,8 +67,13 @@ def synthetic_rollouts(n: int, *, fail_every: int = 0, steps: int = 24, hidden_d
                 images[t, r:r + 8, c:c + 8] = 160
                 if fail and t >= steps // 2:
                     images[t, :image_size // 3, :image_size // 3] = 250
+        ahead = np.minimum(np.arange(steps)[:, None] + np.arange(chunk), steps - 1)
+        chunks = f[ahead, -action_dim:] + chunk_rng.normal(0, 0.01, (steps, chunk, action_dim))
+        if fail:
+            chunks[steps // 2:] += chunk_rng.normal(0, 1.0, (steps - steps // 2, chunk, action_dim))
         out.append(Rollout(features=f, success=not fail, obs=obs, frames=images, action_dim=action_dim,
-                           first_success_step=None if fail else steps - 1, seed=seed * 1000 + i))
+                           first_success_step=None if fail else steps - 1, seed=seed * 1000 + i,
+                           action_chunks=chunks, gripper_dims=(action_dim - 1,)))
     return out
 
 
@@ -75,7 +83,9 @@ def _altered_from(rollout: Rollout, t: int) -> Rollout:
     features[t:] = -3.0 * features[t:] + 5.0
     obs = {k: np.concatenate([v[:t], v[t:] + 5.0]) for k, v in rollout.obs.items()}
     frames = None if rollout.frames is None else np.concatenate([rollout.frames[:t], 255 - rollout.frames[t:]])
-    return replace(rollout, features=features, obs=obs, frames=frames, success=False)
+    chunks = None if rollout.action_chunks is None else \
+        np.concatenate([rollout.action_chunks[:t], -3.0 * rollout.action_chunks[t:] + 5.0])
+    return replace(rollout, features=features, obs=obs, frames=frames, action_chunks=chunks, success=False)
 
 
 def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int = 24, rollouts: int = 8,
@@ -91,9 +101,9 @@ def check_detector(detector: type[Detector] | str, *, seed: int = 0, steps: int 
     if not (isinstance(cls, type) and issubclass(cls, Detector)):
         raise ConformanceError(f"{name} is not a subclass of fgbench.detector.Detector")
     traits = cls.traits(**config)
-    if not isinstance(traits, Traits) or traits.consumes not in ("features", "low_dim", "images"):
-        raise ConformanceError(f"{name}.traits() returned {traits!r}; return a Traits whose consumes is "
-                               "'features', 'low_dim' or 'images'")
+    if not isinstance(traits, Traits) or traits.consumes not in CONSUMES:
+        raise ConformanceError(f"{name}.traits() returned {traits!r}; return a Traits whose consumes is one of "
+                               + ", ".join(repr(c) for c in CONSUMES))
     reason = cls.unavailable_reason(**config)
     if reason is not None:
         raise ConformanceError(f"{name} cannot run here ({reason}); check it with a config that can, e.g. a tiny "

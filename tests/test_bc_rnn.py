@@ -131,7 +131,8 @@ def rnn_rollouts(request, lift_demos, tmp_path_factory):
 
 
 def test_a_tiny_bc_rnn_rolls_out_and_its_stored_features_are_its_state(rnn_rollouts, tmp_path):
-    """Also with action chunks (fgbench.policy, `action_chunk`): a is then the executed ensemble."""
+    """Also with action chunks (fgbench.policy, `action_chunk`): a is then the executed ensemble,
+    and the rollout records each step's chunk (what STAC compares) and the gripper's action dim."""
     policy_path, config, path = rnn_rollouts
     policy = load_policy(policy_path)
     rollouts = load_rollouts(path, with_frames=False)
@@ -143,6 +144,12 @@ def test_a_tiny_bc_rnn_rolls_out_and_its_stored_features_are_its_state(rnn_rollo
         np.testing.assert_allclose(rollout.features[:, :16], h.numpy(), atol=1e-5)
         np.testing.assert_allclose(rollout.features[:, 16:], a.numpy(), atol=1e-5)
         np.testing.assert_allclose(actions, a.numpy(), atol=1e-5)  # no disturbance: a is what ran
+        if policy.config.action_chunk == 1:
+            assert rollout.action_chunks is None and rollout.gripper_dims is None
+        else:
+            with torch.no_grad():
+                np.testing.assert_allclose(rollout.action_chunks, policy._chunk(h).numpy(), atol=1e-5)
+            assert rollout.action_chunks.shape == (13, 4, 7) and rollout.gripper_dims == (6,)
     # two workers (each policy reset per episode) give the same file byte for byte
     again = collect(policy_path, config, workers=2, out=tmp_path / "b.hdf5")
     assert again.read_bytes() == path.read_bytes()

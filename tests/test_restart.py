@@ -52,6 +52,8 @@ class FakeEnv:
 
 
 class FakePolicy:
+    last_chunk = None  # one action per step
+
     def reset(self):
         pass
 

@@ -410,9 +410,9 @@ def check_streaming(detector: str, det: Detector, rollout: Rollout, batch: np.nd
 
 def not_run_reason(detector: str, profile: Profile, sets: RolloutSets | None = None) -> str | None:
     """Why `detector` (with the profile's config) cannot be evaluated here, or None: it says it
-    cannot run on this machine (weights missing, say), it reads frames these rollouts lack, the
-    policy succeeded in none of its training or calibration rollouts, or it is an oracle and the
-    policy failed in none of its training rollouts."""
+    cannot run on this machine (weights missing, say), it reads frames or action chunks these
+    rollouts lack, the policy succeeded in none of its training or calibration rollouts, or it is
+    an oracle and the policy failed in none of its training rollouts."""
     cls = get_detector(detector)
     config = profile.detector_config.get(detector, {})
     reason = cls.unavailable_reason(**config)
@@ -430,6 +430,11 @@ def not_run_reason(detector: str, profile: Profile, sets: RolloutSets | None = N
     if reason is None and sets is not None and cls.traits(**config).consumes == "images" and \
             any(r.frames is None for r in sets.train[:1] + sets.test[:1]):
         reason = "reads camera frames, but these rollouts have none: set record_frames = true in the profile"
+    if reason is None and sets is not None and cls.traits(**config).consumes == "action_chunks" and \
+            any(r.action_chunks is None for r in sets.train[:1] + sets.test[:1]):
+        reason = ("not applicable: it compares the overlapping action chunks a policy predicts at consecutive "
+                  "steps, and this policy predicts one action per step (a policy with action_chunk > 1 in its "
+                  "task file's [policy.<modality>] records its chunks)")
     return reason
 
 

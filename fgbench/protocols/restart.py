@@ -159,7 +159,7 @@ def run_attempt(env: AttemptEnv, policy: AttemptPolicy, monitor: Monitor | None,
             return False
         features = np.concatenate([np.asarray(h).ravel(), np.asarray(action).ravel()]).astype(np.float32)
         frame = Frame(t=t, features=features, obs={k: v for k, v in obs.items() if not k.endswith("_image")},
-                      image=env.frame() if with_image else None)
+                      image=env.frame() if with_image else None, action_chunk=policy.last_chunk)
         s = float(monitor.step(frame))
         scores.append(s)
         if stop and s > tau:
@@ -425,7 +425,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
                     "detector_config": json.dumps(config, sort_keys=True),
                     "rollout_files": json.dumps({k: v for k, v in sets.files.items()
                                                  if k in ("train", "calib", "policy")})}
-            reason = not_run_reason(detector, profile)
+            reason = not_run_reason(detector, profile, sets)
             if reason is not None:
                 log(f"{detector}: not run ({reason})")
                 upsert_rows(out, [{**base, "setting": s, "pool": "all", "metric": "not_run", "value": float("nan"),

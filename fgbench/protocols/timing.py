@@ -265,7 +265,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                     "detector_config": json.dumps(config, sort_keys=True),
                     "rollout_files": json.dumps({**{k: v for k, v in sets.files.items()
                                                    if k in ("train", "calib", "policy")}, **files}, sort_keys=True)}
-            reason = not_run_reason(detector, profile)
+            reason = not_run_reason(detector, profile, sets)
             if reason is not None:
                 log(f"{detector}: not run ({reason})")
                 upsert_rows(out, [{**base, "case": c, "disturbance": d.name, "pool": "all", "metric": "not_run",
