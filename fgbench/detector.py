@@ -33,7 +33,7 @@ import abc
 import importlib
 import pkgutil
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, Literal, Sequence
+from typing import TYPE_CHECKING, ClassVar, Literal, Sequence, get_args
 
 import numpy as np
 
@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from fgbench.figures import FigureContext, FigureEntry
 
 Consumes = Literal["features", "low_dim", "images", "action_chunks"]
-CONSUMES: tuple[str, ...] = ("features", "low_dim", "images", "action_chunks")
+CONSUMES: tuple[str, ...] = get_args(Consumes)
 
 
 @dataclass(frozen=True)
