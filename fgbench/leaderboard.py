@@ -66,6 +66,56 @@ def _policies_section(results: Path) -> list[str]:
     return (["## Experts and policies", ""] + out) if out else []
 
 
+def _cells_section(frames: dict[str, pd.DataFrame], results: Path, profile: str) -> list[str]:
+    """Every task file's (task, modality) cell: which protocols have rows here, the in-domain success
+    of the policy checkpoints those rows were computed on (results/policies.csv, matched by file
+    hash), and why a cell without detection rows has none."""
+    from fgbench.data import IN_DOMAIN
+    from fgbench.profile import PROFILES
+    from fgbench.taskspec import TASKS, get_task
+
+    prof = PROFILES.get(profile) if profile in PROFILES else None
+    path = results / "policies.csv"
+    policies = read_table(path) if path.exists() else pd.DataFrame(
+        columns=["task", "modality", "variant", "policy_hash", "successes", "rollouts", "success_rate", "policy_class"])
+    used: dict[tuple[str, str], set[str]] = {}
+    for df in frames.values():
+        for (task, modality, _), hashes in _policies_used(df).items():
+            used.setdefault((task, modality), set()).update(hashes)
+    names = list(frames)
+    rows = []
+    for task in TASKS.names():
+        spec = get_task(task)
+        for modality in (m for m in ("low_dim", "image") if m in spec.modalities):
+            have = [n for n, df in frames.items() if ((df.task == task) & (df.modality == modality)).any()]
+            evaluated = policies[(policies.task == task) & (policies.modality == modality)
+                                 & (policies.variant == IN_DOMAIN)]
+            train = f"`fgbench train-policy --task {task} --modality {modality}`"
+            if "detection" in have:
+                by_hash = evaluated.set_index("policy_hash")
+                policy = ", ".join(f"{by_hash.loc[h, 'successes']}/{by_hash.loc[h, 'rollouts']}"
+                                   if h in by_hash.index else f"`{h}` not evaluated ({train} evaluates it)"
+                                   for h in sorted(used.get((task, modality), ())))
+                why = ""
+            else:
+                best = evaluated.sort_values("success_rate").iloc[-1] if len(evaluated) else None
+                policy = "–" if best is None else f"best {best.successes}/{best.rollouts} ({best.policy_class})"
+                if best is None:
+                    why = f"no policy trained yet ({train})"
+                elif best.success_rate < spec.success_target:
+                    why = f"no policy reaches the in-domain success target {spec.success_target:.1f}"
+                elif prof is not None and task not in prof.tasks(modality):
+                    why = "not in this profile"
+                else:
+                    why = f"not run yet (`fgbench run --task {task} --modality {modality}`)"
+            rows.append([task, modality, policy or "–", *("✓" if n in have else "–" for n in names), why])
+    return ["## Cells", "",
+            "Every task and modality of the task files. *policy*: in-domain successes of the policy checkpoints the "
+            "rows were computed on, over 50 seeded rollouts (results/policies.csv, matched by file hash); a cell is "
+            "scored once a policy reaches its task's in-domain success target (0.5; tool_hang 0.3).", "",
+            *table(["task", "modality", "policy", *names, "why no detection rows"], rows), ""]
+
+
 def _checkpoint(row) -> str:
     """A policies.csv row's checkpoint: "last", or "step S (selected: step:successes/n ...)"."""
     step = getattr(row, "selected_step", None)
@@ -238,6 +288,7 @@ def build(results: Path, profile: str, split: str = "test") -> str:
     lines += _bundles(frames)
     lines += _policy_mismatches(frames)
     lines += _fit_mismatches(frames)
+    lines += _cells_section(frames, results, profile)
     for p in protocols:
         if p.name in frames:
             lines += p.section(frames[p.name], ref, profile)

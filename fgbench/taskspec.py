@@ -228,6 +228,9 @@ class TaskSpec:
     # max_attempts_factor; files: modality -> a robomimic dataset its policies train on instead
     demos: dict = field(default_factory=dict)
     policy: dict = field(default_factory=dict)  # [policy.<modality>]: PolicyConfig defaults of this task
+    # the in-domain success rate (over 50 seeded rollouts) a policy needs before its cell is scored:
+    # below it a cell's failures say little about a detector
+    success_target: float = 0.5
 
     def disturbance(self, name: str) -> DisturbanceSpec:
         try:
@@ -268,7 +271,7 @@ class TaskSpec:
     def parse(cls, table: dict, source: str = "") -> "TaskSpec":
         where = source or "task file"
         allowed = {"name", "env_name", "robots", "horizon", "description", "env_kwargs", "modalities", "variants",
-                   "disturbances", "frame_camera", "demos", "policy"}
+                   "disturbances", "frame_camera", "demos", "policy", "success_target"}
         _check_keys(where, table, allowed, {"name", "env_name", "robots", "horizon", "modalities", "variants"})
         name = str(table["name"])
         horizon = table["horizon"]
@@ -342,6 +345,9 @@ class TaskSpec:
             # the keys are checked against PolicyConfig by pipeline.policy_config (no torch import here)
             policy[mod_name] = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
 
+        target = table.get("success_target", 0.5)
+        if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0 < target <= 1:
+            raise SpecError(f"{where}: success_target must be a number in (0, 1], got {target!r}")
         disturbances = {
             d_name: DisturbanceSpec.parse(f"{where}.disturbances.{d_name}", d_name, d)
             for d_name, d in table.get("disturbances", {}).items()
@@ -360,6 +366,7 @@ class TaskSpec:
             source=source,
             demos=demos,
             policy=policy,
+            success_target=float(target),
         )
 
 

@@ -222,3 +222,33 @@ def test_overview_sets_within_condition_auroc_beside_pooled_with_what_is_behind_
     assert "| knn | 0.600 | **0.750** |" in text
     assert "- lift / low_dim: 1 policy; pooled 70 test rollouts (30 failures); within: a (20 / 25), b (22 / 30)" in text
     assert "- c: seeds 30000-30042 (2 batches): 3 failures, 40 successes; why" in text
+
+
+def test_cells_name_the_policy_behind_the_rows_and_why_a_cell_has_none(tmp_path):
+    from fgbench.pipeline import POLICIES_KEY
+
+    files = json.dumps({"train": "t1", "policy": "aaaa"})
+    _write(tmp_path, [{**r, "rollout_files": files} for r in _rows("failguard", 0, 0.8)])
+
+    def policy(task, successes, policy_hash, policy_class="bc", modality="low_dim"):
+        return {"task": task, "modality": modality, "variant": "in_domain", "rollouts": 50, "successes": successes,
+                "success_rate": successes / 50, "policy_hash": policy_hash, "policy_class": policy_class,
+                "policy_seed": 0, "demos_source": "scripted expert", "n_demos": 50, "train_steps": 5000,
+                "train_seconds": 60.0, "rollout_steps_per_s_per_worker": 40.0}
+
+    rows = [policy("lift", 45, "aaaa"), policy("transport", 22, "tttt", "bc_rnn"),
+            policy("tool_hang", 18, "hhhh", "bc_rnn")]  # 0.36: above tool_hang's target of 0.3
+    upsert_rows(tmp_path / "policies.csv", rows, key=POLICIES_KEY)
+    section = lb.build(tmp_path, "t").split("## Cells")[1].split("\n## ")[0]
+    cells = {tuple(line.split(" | ")[:2]): line for line in section.splitlines() if line.startswith("| ")}
+    assert len(cells) == 1 + 10  # the header and every task file's two modalities
+    assert cells[("| lift", "low_dim")].startswith("| lift | low_dim | 45/50 | ✓ |")
+    assert "no policy reaches the in-domain success target 0.5" in cells[("| transport", "low_dim")]
+    assert "best 22/50 (bc_rnn)" in cells[("| transport", "low_dim")]
+    assert "not run yet (`fgbench run --task tool_hang --modality low_dim`)" in cells[("| tool_hang", "low_dim")]
+    assert "no policy trained yet (`fgbench train-policy --task square --modality image`)" in cells[("| square", "image")]
+
+    # the rows' policy has no evaluation of its own: the cell says so instead of another checkpoint's rate
+    upsert_rows(tmp_path / "policies.csv", [policy("lift", 48, "bbbb")], key=POLICIES_KEY)
+    text = lb.build(tmp_path, "t")
+    assert "| lift | low_dim | `aaaa` not evaluated (`fgbench train-policy --task lift --modality low_dim` evaluates it)" in text

@@ -27,6 +27,8 @@ def test_five_robomimic_tasks_with_robomimic_horizons():
         assert spec.modality("image").image_size == 84
     assert get_task("transport").robots == ("Panda", "Panda")
     assert get_task("transport").env_kwargs == {"env_configuration": "opposed"}
+    assert {n: get_task(n).success_target for n in EXPECTED_ENVS} == {
+        "lift": 0.5, "can": 0.5, "square": 0.5, "tool_hang": 0.3, "transport": 0.5}
 
 
 def _placement(task, variant, sampler):
@@ -135,6 +137,14 @@ def test_task_files_from_environment_variable(tmp_path, monkeypatch, fresh_task_
 def test_malformed_task_files_are_rejected_with_the_reason(tmp_path, extra, message, fresh_task_registry):
     with pytest.raises(SpecError, match=message):
         load_task_file(_write(tmp_path, extra=extra))
+
+
+@pytest.mark.parametrize("value", ["2", "0", "true", '"high"'])
+def test_success_target_must_be_a_rate(tmp_path, value, fresh_task_registry):
+    path = _write(tmp_path)
+    path.write_text(path.read_text().replace("horizon = 50", f"horizon = 50\nsuccess_target = {value}"))
+    with pytest.raises(SpecError, match="success_target must be a number in"):
+        load_task_file(path)
 
 
 def test_missing_and_invalid_task_files(tmp_path):
