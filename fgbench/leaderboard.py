@@ -54,7 +54,7 @@ def _policies_section(results: Path) -> list[str]:
         p = read_table(policies)
         rows = [[r.task, r.modality, r.policy_class, str(r.policy_seed), r.variant, f"{r.successes}/{r.rollouts}",
                  fmt(r.success_rate, digits=2), str(r.n_demos), r.demos_source, str(r.train_steps), _checkpoint(r),
-                 f"{r.train_seconds / 60:.1f}", f"{r.rollout_steps_per_s_per_worker:.0f}"]
+                 fmt(r.train_seconds / 60, digits=1), f"{r.rollout_steps_per_s_per_worker:.0f}"]
                 for r in p.sort_values(["task", "modality", "policy_class", "policy_seed", "variant"]).itertuples()]
         out += ["### Behaviour-cloning policies (rollouts stop at success)", "",
                 "Training time and rollout speed were measured on the 2-core CPU machine that made the row, "

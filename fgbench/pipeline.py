@@ -174,8 +174,9 @@ def demos_source(policy_path: Path) -> str:
 
 
 def train_seconds(policy_path: Path, policy) -> float:
-    """How long the checkpoint's training took (its cache record; older checkpoints kept it inside)."""
-    return float(cache.measured(policy_path, "train_seconds", policy.extra.get("train_seconds", 0.0)))
+    """How long the checkpoint's training took (its cache record; older checkpoints kept it inside);
+    NaN where neither has it (a shipped checkpoint: it was trained elsewhere)."""
+    return float(cache.measured(policy_path, "train_seconds", policy.extra.get("train_seconds", float("nan"))))
 
 
 SELECTION_SEED = 500_000  # checkpoint selection's rollouts: disjoint from demos, evaluation and protocols

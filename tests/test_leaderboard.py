@@ -249,6 +249,8 @@ def test_cells_name_the_policy_behind_the_rows_and_why_a_cell_has_none(tmp_path)
     assert "no policy trained yet (`fgbench train-policy --task square --modality image`)" in cells[("| square", "image")]
 
     # the rows' policy has no evaluation of its own: the cell says so instead of another checkpoint's rate
-    upsert_rows(tmp_path / "policies.csv", [policy("lift", 48, "bbbb")], key=POLICIES_KEY)
+    upsert_rows(tmp_path / "policies.csv", [{**policy("lift", 48, "bbbb"), "train_seconds": float("nan")}],
+                key=POLICIES_KEY)
     text = lb.build(tmp_path, "t")
+    assert "| lift | low_dim | bc | 0 | in_domain | 48/50 | 0.96 | 50 | scripted expert | 5000 | last | – | 40 |" in text
     assert "| lift | low_dim | `aaaa` not evaluated (`fgbench train-policy --task lift --modality low_dim` evaluates it)" in text
