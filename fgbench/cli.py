@@ -459,10 +459,10 @@ def restart(
     task: str = typer.Option(..., "--task", "-t", help="Task."),
     modality: str = typer.Option("low_dim", "--modality", "-m", help="low_dim or image."),
     detector: Optional[List[str]] = typer.Option(None, "--detector", "-d",
-                                                 help="Monitoring detector(s) (default: failguard)."),
+                                                 help="Monitoring detector(s) (default: the profile's restart_detectors)."),
     profile: str = typer.Option("default", "--profile", "-p", help="Run size: smoke, default, paper."),
     split: str = _split_option(),
-    seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's)."),
+    seeds: Optional[int] = typer.Option(None, help="Detector training seeds (default: the profile's restart_seeds)."),
     episodes: Optional[int] = typer.Option(None, help="Seeded episodes (default: 2 x the profile's test_rollouts)."),
     setting: Optional[List[str]] = typer.Option(None, "--setting", help="paper (disturbance only before the first "
                                                 "restart; default) and/or strict (drawn anew every attempt)."),
@@ -477,8 +477,9 @@ def restart(
     prof = _profile(profile, split, alpha=alpha)
     prof.apply_sim()
     options = dict(settings=setting or ["paper"], episodes=episodes, p=p_disturb, max_restarts=max_restarts)
-    seed_list = range(seeds if seeds is not None else prof.detector_seeds)
-    _run_one(Job("restart", task, modality, tuple(detector or ["failguard"]), tuple(seed_list), options), prof,
+    # the same defaults as `run --all`, so that either command makes the same rows
+    seed_list = range(seeds if seeds is not None else prof.restart_seeds)
+    _run_one(Job("restart", task, modality, tuple(detector or prof.restart_detectors), tuple(seed_list), options), prof,
              workers, force)
 
 

@@ -107,3 +107,15 @@ def test_the_commit_is_read_when_the_command_starts():
     git_commit.cache_clear()
     assert runner.invoke(app, ["list", "tasks"]).exit_code == 0
     assert git_commit.cache_info().currsize == 1
+
+
+def test_restart_defaults_to_the_profiles_restart_detectors_and_seeds(monkeypatch):
+    from fgbench import cli
+
+    jobs = []
+    monkeypatch.setattr(cli, "_run_one", lambda job, profile, workers, force=False: jobs.append((job, profile)))
+    result = runner.invoke(app, ["restart", "--task", "lift"])
+    assert result.exit_code == 0, result.output
+    [(job, profile)] = jobs
+    assert job.detectors == profile.restart_detectors == ("failguard", "mahalanobis")
+    assert job.seeds == tuple(range(profile.restart_seeds)) == (0,)  # not the profile's 3 detection seeds
