@@ -66,7 +66,7 @@ def _policies_section(results: Path) -> list[str]:
     return (["## Experts and policies", ""] + out) if out else []
 
 
-def _cells_section(frames: dict[str, pd.DataFrame], results: Path, profile: str) -> list[str]:
+def _cells_section(frames: dict[str, pd.DataFrame], results: Path, profile: str, split: str) -> list[str]:
     """Every task file's (task, modality) cell: which protocols have rows here, the in-domain success
     of the policy checkpoints those rows were computed on (results/policies.csv, matched by file
     hash), and why a cell without detection rows has none."""
@@ -107,7 +107,8 @@ def _cells_section(frames: dict[str, pd.DataFrame], results: Path, profile: str)
                 elif prof is not None and task not in prof.tasks(modality):
                     why = "not in this profile"
                 else:
-                    why = f"not run yet (`fgbench run --task {task} --modality {modality}`)"
+                    on = f" --profile {profile}" * (profile != "default") + f" --split {split}" * (split != "test")
+                    why = f"not run yet (`fgbench run --task {task} --modality {modality}{on}`)"
             rows.append([task, modality, policy or "–", *("✓" if n in have else "–" for n in names), why])
     return ["## Cells", "",
             "Every task and modality of the task files. *policy*: in-domain successes of the policy checkpoints the "
@@ -288,7 +289,7 @@ def build(results: Path, profile: str, split: str = "test") -> str:
     lines += _bundles(frames)
     lines += _policy_mismatches(frames)
     lines += _fit_mismatches(frames)
-    lines += _cells_section(frames, results, profile)
+    lines += _cells_section(frames, results, profile, split)
     for p in protocols:
         if p.name in frames:
             lines += p.section(frames[p.name], ref, profile)

@@ -245,7 +245,7 @@ def test_cells_name_the_policy_behind_the_rows_and_why_a_cell_has_none(tmp_path)
     assert cells[("| lift", "low_dim")].startswith("| lift | low_dim | 45/50 | ✓ |")
     assert "no policy reaches the in-domain success target 0.5" in cells[("| transport", "low_dim")]
     assert "best 22/50 (bc_rnn)" in cells[("| transport", "low_dim")]
-    assert "not run yet (`fgbench run --task tool_hang --modality low_dim`)" in cells[("| tool_hang", "low_dim")]
+    assert "not run yet (`fgbench run --task tool_hang --modality low_dim --profile t`)" in cells[("| tool_hang", "low_dim")]
     assert "no policy trained yet (`fgbench train-policy --task square --modality image`)" in cells[("| square", "image")]
 
     # the rows' policy has no evaluation of its own: the cell says so instead of another checkpoint's rate
