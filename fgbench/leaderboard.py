@@ -83,9 +83,10 @@ def _cells_section(frames: dict[str, pd.DataFrame], results: Path, profile: str,
         for (task, modality, _), hashes in _policies_used(df).items():
             used.setdefault((task, modality), set()).update(hashes)
     names = list(frames)
-    rows = []
+    rows, targets = [], {}
     for task in TASKS.names():
         spec = get_task(task)
+        targets.setdefault(spec.success_target, []).append(task)
         for modality in (m for m in ("low_dim", "image") if m in spec.modalities):
             have = [n for n, df in frames.items() if ((df.task == task) & (df.modality == modality)).any()]
             evaluated = policies[(policies.task == task) & (policies.modality == modality)
@@ -113,7 +114,9 @@ def _cells_section(frames: dict[str, pd.DataFrame], results: Path, profile: str,
     return ["## Cells", "",
             "Every task and modality of the task files. *policy*: in-domain successes of the policy checkpoints the "
             "rows were computed on, over 50 seeded rollouts (results/policies.csv, matched by file hash); a cell is "
-            "scored once a policy reaches its task's in-domain success target (0.5; tool_hang 0.3).", "",
+            "scored once a policy reaches its task file's in-domain `success_target` ("
+            + "; ".join(f"{', '.join(tasks)} {target:g}" for target, tasks in sorted(targets.items(), reverse=True))
+            + ").", "",
             *table(["task", "modality", "policy", *names, "why no detection rows"], rows), ""]
 
 

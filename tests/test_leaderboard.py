@@ -242,6 +242,7 @@ def test_cells_name_the_policy_behind_the_rows_and_why_a_cell_has_none(tmp_path)
     section = lb.build(tmp_path, "t").split("## Cells")[1].split("\n## ")[0]
     cells = {tuple(line.split(" | ")[:2]): line for line in section.splitlines() if line.startswith("| ")}
     assert len(cells) == 1 + 10  # the header and every task file's two modalities
+    assert "`success_target` (can, lift, square, transport 0.5; tool_hang 0.3)" in section
     assert cells[("| lift", "low_dim")].startswith("| lift | low_dim | 45/50 | ✓ |")
     assert "no policy reaches the in-domain success target 0.5" in cells[("| transport", "low_dim")]
     assert "best 22/50 (bc_rnn)" in cells[("| transport", "low_dim")]
