@@ -88,6 +88,16 @@ def conformal_threshold(calibration_scores, alpha: float) -> Value:
     return Value(float(s[k - 1]))
 
 
+def min_calibration_successes(alpha: float) -> int:
+    """The fewest calibration successes that give `conformal_threshold` a finite value at level alpha
+    (19 at alpha = 0.05): the smallest n with ⌈(n+1)(1-α)⌉ <= n. (conformal_threshold keeps its own
+    formula for its message: its source is part of every cached fit's key.)"""
+    n = 1
+    while math.ceil((n + 1) * (1 - alpha)) > n:
+        n += 1
+    return n
+
+
 def thresholded(labels, scores, threshold: float) -> dict[str, Value]:
     """FPR, TPR, balanced accuracy and F1 of 'alarm if score > threshold'."""
     labels, scores = np.asarray(labels, dtype=int), np.asarray(scores, dtype=float)
