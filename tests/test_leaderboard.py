@@ -216,12 +216,15 @@ def test_overview_sets_within_condition_auroc_beside_pooled_with_what_is_behind_
              within("failguard", 0.99, "c_within", 3, 40), within("knn", 0.10, "c_within", 3, 40)]  # insufficient
     rows.append({**rows[-1], "metric": "test_rollouts", "value": 43.0, "n_fail": np.nan, "n_success": np.nan,
                  "insufficient": np.nan, "reason": "seeds 30000-30042 (2 batches): 3 failures, 40 successes; why"})
+    rows.append({**rows[-1], "pool": "all", "metric": "calibration_successes", "value": 19.0,
+                 "reason": "seeds 20000-20079 (2 batches): 61 failures, 19 successes; enough"})
     _write(tmp_path, rows)
     text = lb.build(tmp_path, "t")
     assert "| failguard | **0.700** (paper 1.000) | 0.700 |" in text  # within (0.80 + 0.60) / 2, not c's 0.99
     assert "| knn | 0.600 | **0.750** |" in text
     assert "- lift / low_dim: 1 policy; pooled 70 test rollouts (30 failures); within: a (20 / 25), b (22 / 30)" in text
     assert "- c: seeds 30000-30042 (2 batches): 3 failures, 40 successes; why" in text
+    assert "- calibration, in-domain: seeds 20000-20079 (2 batches): 61 failures, 19 successes; enough" in text
 
 
 def test_cells_name_the_policy_behind_the_rows_and_why_a_cell_has_none(tmp_path):

@@ -36,7 +36,11 @@ def test_conformal_threshold_quantile_and_too_few():
     s = np.arange(1, 20)  # n = 19, alpha 0.1: k = ceil(20 * 0.9) = 18
     assert M.conformal_threshold(s, 0.1).value == 18
     v = M.conformal_threshold([1, 2, 3], 0.05)
-    assert v.value == math.inf and "too few" in v.reason
+    assert v.value == math.inf and "too few" in v.reason and "need 19" in v.reason
+    for alpha in (0.05, 0.1, 0.2, 0.01):  # the least count is the first with a finite threshold
+        n = M.min_calibration_successes(alpha)
+        assert math.isfinite(M.conformal_threshold(np.arange(n), alpha).value)
+        assert M.conformal_threshold(np.arange(n - 1), alpha).value == math.inf
 
 
 def test_conformal_threshold_controls_false_alarms_on_fresh_successes():

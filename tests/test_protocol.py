@@ -273,12 +273,61 @@ def test_adaptive_test_sets_grow_in_contiguous_seeded_batches_and_say_why_they_s
     assert all(r["reason"] == sets.test_sets[r["pool"].removesuffix("_within")].describe() for r in rows)
 
 
+def test_calib_stop_grows_the_calibration_set_until_its_threshold_is_finite():
+    from fgbench.protocols.common import calib_stop
+
+    assert calib_stop(31, 9, 0.05, None).startswith("fixed size")  # no calib_cap: one batch, as before
+    assert calib_stop(21, 19, 0.05, 160).startswith("19 successes: enough")  # 19 is the least at alpha 0.05
+    assert calib_stop(31, 9, 0.05, 160) is None  # tool_hang's 9 of 40: another batch
+    assert calib_stop(41, 18, 0.05, 160) is None
+    assert calib_stop(142, 18, 0.05, 160).startswith("the cap of 160 rollouts reached with 18 successes")
+    assert calib_stop(40, 0, 0.05, 160) == "no success in 40 rollouts"
+    assert "beyond the cap" in calib_stop(38, 2, 0.05, 160)  # 19 would take ~380 rollouts
+    assert calib_stop(36, 4, 0.05, 160) is None  # optimistic: 5 in 40 reaches 19 by 152
+    assert calib_stop(39, 9, 0.1, 160).startswith("9 successes: enough")  # alpha 0.1 needs 9
+
+
+def test_an_adaptive_calibration_set_grows_in_seeded_batches_and_keys_the_fits(monkeypatch):
+    """With a calib_cap, the calibration rollouts get more seeded batches exactly while calib_stop
+    says so; batch 0 is the fixed-size set's, the seeds run on without a gap, every batch keys the
+    fitted detector, and the detection rows say how the set came to be. Without one, the files
+    (hence every cached fit) are those of before."""
+    from fgbench import metrics as M
+    from fgbench.profile import PROFILES
+    from fgbench.protocols import common
+    from fgbench.protocols.detection import evaluate
+
+    fixed = PROFILES.get("smoke").with_overrides(policy_seeds=1)
+    before = common.collect_sets("lift", "low_dim", fixed, workers=2, include_test=False)
+    assert [k for k in common.fit_inputs(before.files)] == ["train", "calib", "policy"]
+    assert before.calib_set.batches == 1 and before.calib_set.stop.startswith("fixed size")
+    first = sum(r.success for r in before.calib)
+    assert 0 < first < len(before.calib), "the smoke policy's calibration set needs both outcomes"
+    monkeypatch.setattr(M, "min_calibration_successes", lambda alpha: first + 1)  # one batch is too few
+    adaptive = fixed.with_overrides(calib_cap=3 * fixed.calib_rollouts)
+    sets = common.collect_sets("lift", "low_dim", adaptive, workers=2)
+    record = sets.calib_set
+    assert record.batches > 1 and "calib#1" in sets.files and sets.files["calib"] == before.files["calib"]
+    assert [r.seed for r in sets.calib] == list(range(common.SEED_BASE["calib"],
+                                                      common.SEED_BASE["calib"] + record.rollouts))
+    assert record.successes == sum(r.success for r in sets.calib)
+    assert record.stop == common.calib_stop(record.failures, record.successes, adaptive.alpha, adaptive.calib_cap)
+    assert "calib#1" in common.fit_inputs(sets.files)
+    path = common.detector_path("lift", "low_dim", "episode_length", 0, sets.files, {}, adaptive.alpha)
+    assert path != common.detector_path("lift", "low_dim", "episode_length", 0, before.files, {}, adaptive.alpha)
+    rows = evaluate("episode_length", 0, sets, adaptive, "lift", "low_dim")
+    calibration = next(r for r in rows if r["metric"] == "calibration_successes")
+    assert calibration["value"] == record.successes and calibration["reason"] == record.describe()
+
+
 def test_test_cap_below_a_batch_is_refused_in_one_line():
     from fgbench.errors import SpecError
     from fgbench.profile import Profile
 
     with pytest.raises(SpecError, match="test_cap must be an integer >= test_rollouts"):
         Profile.parse({"name": "x", "low_dim_tasks": ["lift"], "test_rollouts": 30, "test_cap": 20}, "x.toml")
+    with pytest.raises(SpecError, match="calib_cap must be an integer >= calib_rollouts"):
+        Profile.parse({"name": "x", "low_dim_tasks": ["lift"], "calib_rollouts": 40, "calib_cap": 39}, "x.toml")
 
 
 def test_the_dev_split_rolls_out_seeds_of_its_own_beside_the_test_results(tmp_path, monkeypatch):

@@ -24,6 +24,7 @@ import pickle
 import sys
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from types import ModuleType
 
@@ -84,6 +85,7 @@ class RolloutSets:
     bundle: str = COLUMN_DEFAULTS["bundle"]  # the imported bundle the policy came from (manifest sha256), if any
     test_sets: dict[str, ConditionRollouts] = field(default_factory=dict)  # condition -> how its rollouts came to be
     first_batch: list[bool] = field(default_factory=list)  # per test rollout: in its condition's first batch (empty: all)
+    calib_set: ConditionRollouts | None = None  # how the calibration rollouts came to be
 
     @property
     def conditions(self) -> list[str]:
@@ -185,13 +187,34 @@ def batch_stop(failures: int, successes: int, cap: int | None) -> str | None:
     return None
 
 
+def calib_stop(failures: int, successes: int, alpha: float, cap: int | None) -> str | None:
+    """Why the calibration set, with these outcomes so far, gets no further batch (None: roll out
+    another). It grows until its successes give a finite threshold at `alpha`
+    (M.min_calibration_successes) or it holds `cap` rollouts (None: after the first batch), and
+    stops early when no success so far, or an optimistic projection, says the cap cannot get there."""
+    need, rollouts = M.min_calibration_successes(alpha), failures + successes
+    if cap is None:
+        return "fixed size (the profile sets no calib_cap)"
+    if successes >= need:
+        return f"{successes} successes: enough for a finite threshold at alpha={alpha} (>= {need})"
+    if rollouts >= cap:
+        return f"the cap of {cap} rollouts reached with {successes} successes (alpha={alpha} needs {need})"
+    if successes == 0:
+        return f"no success in {rollouts} rollouts"
+    if rollouts * need / (successes + 1) > cap:
+        return (f"{successes} successes in {rollouts}: {need} would take about {round(rollouts * need / successes)} "
+                f"rollouts, beyond the cap of {cap}")
+    return None
+
+
 def collect_plan(policy: str | Path, task: str, modality: str, profile: Profile, workers: int | None = None,
                  include_test: bool = True) -> tuple[dict, dict[str, Path], dict[str, ConditionRollouts], dict[str, str]]:
     """The rollout files of the cell's `rollout_plan` for `policy`, collected or found in the cache,
-    with each test condition grown batch by batch while `batch_stop` says so (the profile's
-    test_cap): {key: CollectConfig}, {key: file}, {condition: ConditionRollouts}, {condition: why
-    skipped}. A condition's batch k > 0 has the key "test/<condition>#k" and the seeds after batch
-    k-1's; the outcomes decide, so every run (and a bundle's import) grows the same batches."""
+    with the calibration set and each test condition grown batch by batch while `calib_stop` and
+    `batch_stop` say so (the profile's calib_cap and test_cap): {key: CollectConfig}, {key: file},
+    {"calib" | "test/<condition>": ConditionRollouts}, {condition: why skipped}. Batch k > 0 of a
+    key has the key "<key>#k" and the seeds after batch k-1's; the outcomes decide, so every run
+    (and a bundle's import) grows the same batches."""
     from fgbench.hdf5io import read_episode_attrs  # h5py: not imported by readers of results
     from fgbench.rollout import collect
 
@@ -199,19 +222,34 @@ def collect_plan(policy: str | Path, task: str, modality: str, profile: Profile,
     configs, paths, grown = {}, {}, {}
     for key, config in planned.items():
         configs[key], paths[key] = config, collect(policy, config, workers=workers)
-        if not key.startswith("test/"):
+        if key == "calib":
+            cap, stop = profile.calib_cap, partial(calib_stop, alpha=profile.alpha, cap=profile.calib_cap)
+        elif key.startswith("test/"):
+            cap, stop = profile.test_cap, partial(batch_stop, cap=profile.test_cap)
+        else:
             continue
         outcomes = [bool(o["success"]) for o in read_episode_attrs(paths[key])]
         batches = 1
-        while (stop := batch_stop(outcomes.count(False), outcomes.count(True), profile.test_cap)) is None:
-            more = replace(config, seed=config.seed + len(outcomes), n=min(config.n, profile.test_cap - len(outcomes)))
+        while (why := stop(outcomes.count(False), outcomes.count(True))) is None:
+            more = replace(config, seed=config.seed + len(outcomes), n=min(config.n, cap - len(outcomes)))
             more_key = f"{key}#{batches}"
             configs[more_key], paths[more_key] = more, collect(policy, more, workers=workers)
             outcomes += [bool(o["success"]) for o in read_episode_attrs(paths[more_key])]
             batches += 1
-        grown[config.condition] = ConditionRollouts(config.condition, config.seed, batches, outcomes.count(False),
-                                                    outcomes.count(True), stop)
+        grown[key] = ConditionRollouts(config.condition, config.seed, batches, outcomes.count(False),
+                                       outcomes.count(True), why)
     return configs, paths, grown, skipped
+
+
+def split_of(key: str) -> str:
+    """The split of a rollout-plan key: "train", "calib" or "test/<condition>" ("calib#1" -> "calib")."""
+    return key.split("#")[0]
+
+
+def fit_inputs(files: dict[str, str]) -> dict[str, str]:
+    """The entries of RolloutSets.files a fitted, calibrated detector depends on: the policy and
+    the training and calibration rollouts (every calibration batch)."""
+    return {k: v for k, v in files.items() if k == "policy" or split_of(k) in ("train", "calib")}
 
 
 def collect_sets(task: str, modality: str, profile: Profile, workers: int | None = None,
@@ -220,20 +258,22 @@ def collect_sets(task: str, modality: str, profile: Profile, workers: int | None
     a fitted, calibrated detector) test sets of (task, modality) for the cell's policy `policy_seed`,
     collected or found in the cache (`collect_plan`)."""
     policy = policy_for(task, modality, profile, workers, policy_seed)
-    configs, paths, test_sets, skipped = collect_plan(policy, task, modality, profile, workers, include_test)
+    configs, paths, grown, skipped = collect_plan(policy, task, modality, profile, workers, include_test)
     files, loaded = {}, {}
     for key, config in configs.items():
         loaded[key] = load_rollouts(paths[key], with_frames=config.record_frames)
         files[key] = cache.file_hash(paths[key])
+    calib = [r for k, rs in loaded.items() if split_of(k) == "calib" for r in rs]
     test = [r for k, rs in loaded.items() if k.startswith("test/") for r in rs]
     first_batch = [k.count("#") == 0 for k, rs in loaded.items() if k.startswith("test/") for r in rs]
+    test_sets = {record.condition: record for key, record in grown.items() if key.startswith("test/")}
     files["policy"] = cache.file_hash(policy)
     from fgbench.bundle import bundle_of
     from fgbench.pipeline import demos_source
 
-    return RolloutSets(loaded["train"], loaded["calib"], test, files, policy_path=str(policy), skipped=skipped,
+    return RolloutSets(loaded["train"], calib, test, files, policy_path=str(policy), skipped=skipped,
                        policy_seed=policy_seed, demos_source=demos_source(policy), bundle=bundle_of(policy),
-                       test_sets=test_sets, first_batch=first_batch)
+                       test_sets=test_sets, first_batch=first_batch, calib_set=grown.get("calib"))
 
 
 # -- fitting, calibrating, and the fitted-detector store ----------------------------------------
@@ -298,7 +338,7 @@ def detector_path(task: str, modality: str, detector: str, seed: int, files: dic
     """Where the fitted, calibrated detector of (task, modality, detector, seed) is cached: keyed by
     the training/calibration rollouts and policy (`files`: RolloutSets.files), config, alpha and the
     fit code's version. Read by calibrated_detector and `fgbench report`."""
-    inputs = {k: v for k, v in files.items() if k in ("train", "calib", "policy")}
+    inputs = fit_inputs(files)
     return cache.artifact_path("detectors", f"{task}-{modality}-{detector}-s{seed}", inputs, config, alpha,
                                fit_version(detector), suffix=".pkl")
 

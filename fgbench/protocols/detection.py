@@ -121,7 +121,8 @@ def evaluate(detector: str, seed: int, sets: RolloutSets, profile: Profile, task
     rows += [
         {**base, "pool": "all", "metric": "threshold", "value": tau.value, "reason": tau.reason},
         {**base, "pool": "all", "metric": "band_width", "value": band.width, "reason": band.reason},
-        {**base, "pool": "all", "metric": "calibration_successes", "value": float(len(calib)), "reason": ""},
+        {**base, "pool": "all", "metric": "calibration_successes", "value": float(len(calib)),
+         "reason": sets.calib_set.describe() if sets.calib_set else ""},
         {**base, "pool": "all", "metric": "step_latency_ms", "value": latency_ms, "reason": ""},
         {**base, "pool": "all", "metric": "fit_seconds", "value": fit_seconds, "reason": ""},
         {**base, "pool": "all", "metric": "training_rollouts", "value": float(fitted.training_rollouts), "reason": ""},
@@ -554,6 +555,11 @@ def _test_set_lines(cell: Cell) -> list[str]:
     for (policy, pool), rows in df.groupby(["policy_seed", "pool"], sort=True):
         who = f" (policy {policy})" if several else ""
         lines.append(f"- {pool.removesuffix('_within')}{who}: {rows.reason.iloc[0]}")
+    # how the calibration set came to be (rows written before calib_cap existed have no reason)
+    calib = cell.df[(cell.df.metric == "calibration_successes") & (cell.df.reason.fillna("") != "")]
+    for policy, rows in calib.groupby("policy_seed", sort=True):
+        who = f" (policy {policy})" if several else ""
+        lines.append(f"- calibration, in-domain{who}: {rows.reason.iloc[0]}")
     return lines + [""]
 
 

@@ -44,8 +44,8 @@ from fgbench.episode import EpisodeEnv, EpisodePolicy, run_steps
 from fgbench.errors import FgbenchError, one_line
 from fgbench.profile import Profile
 from fgbench.protocols.base import Job, Protocol, register_protocol
-from fgbench.protocols.common import (ERROR_METRIC, calibrated_detector, collect_sets, load_detector_payload,
-                                      not_run_reason)
+from fgbench.protocols.common import (ERROR_METRIC, calibrated_detector, collect_sets, fit_inputs,
+                                      load_detector_payload, not_run_reason)
 from fgbench.sim import sim_key
 from fgbench.tables import and_over_policies, metric_table, table
 from fgbench.taskspec import DisturbanceSpec, get_task
@@ -423,8 +423,7 @@ def run_restart(task: str, modality: str, detectors: list[str], profile: Profile
                     "alpha": profile.alpha,
                     "episode_seeds": f"{episode_seeds[0]}-{episode_seeds[-1]}" if episode_seeds else "",
                     "detector_config": json.dumps(config, sort_keys=True),
-                    "rollout_files": json.dumps({k: v for k, v in sets.files.items()
-                                                 if k in ("train", "calib", "policy")})}
+                    "rollout_files": json.dumps(fit_inputs(sets.files))}
             reason = not_run_reason(detector, profile, sets)
             if reason is not None:
                 log(f"{detector}: not run ({reason})")

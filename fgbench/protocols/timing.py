@@ -36,7 +36,7 @@ from fgbench.errors import FgbenchError, one_line
 from fgbench.profile import Profile
 from fgbench.protocols.base import Job, Protocol, register_protocol
 from fgbench.protocols.common import (ERROR_METRIC, calibrated_detector, checked_scores, collect_condition,
-                                      collect_sets, collection_config, not_run_reason)
+                                      collect_sets, collection_config, fit_inputs, not_run_reason)
 from fgbench.tables import and_over_policies, metric_table
 from fgbench.taskspec import get_task
 
@@ -263,8 +263,7 @@ def run_timing(task: str, modality: str, detectors: list[str], profile: Profile,
                     "profile": profile.results_name,
                     "detector": detector, "seed": seed, "alpha": profile.alpha, "recover_within": within,
                     "detector_config": json.dumps(config, sort_keys=True),
-                    "rollout_files": json.dumps({**{k: v for k, v in sets.files.items()
-                                                   if k in ("train", "calib", "policy")}, **files}, sort_keys=True)}
+                    "rollout_files": json.dumps({**fit_inputs(sets.files), **files}, sort_keys=True)}
             reason = not_run_reason(detector, profile, sets)
             if reason is not None:
                 log(f"{detector}: not run ({reason})")
