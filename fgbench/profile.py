@@ -36,6 +36,10 @@ class Profile:
     demos: int | None = None  # expert demos per policy (None: each task's own, tasks/<task>.toml [demos] n, else 50)
     train_rollouts: int = 50  # in-domain rollouts; detectors train on their successes
     calib_rollouts: int = 40  # in-domain rollouts; their successes calibrate the threshold
+    # Where set, the calibration rollouts grow in seeded batches of calib_rollouts until their
+    # successes give a finite threshold at alpha (19 at 0.05; a weak policy's 40 rollouts may hold
+    # fewer, and then no alarm ever fires) or calib_cap rollouts (protocols.common.calib_stop).
+    calib_cap: int | None = None
     test_rollouts: int = 30  # per condition (where test_cap is set: per batch)
     # Adaptive test sets: where set, a condition's test rollouts grow in seeded batches of
     # test_rollouts until both classes reach the pool floor (protocols.common.MIN_CLASS_COUNT), the
@@ -112,6 +116,10 @@ class Profile:
                                              or profile.test_cap < profile.test_rollouts):
             raise SpecError(f"{source}: test_cap must be an integer >= test_rollouts ({profile.test_rollouts}), "
                             f"got {profile.test_cap!r}; leave it out for fixed-size test sets")
+        if profile.calib_cap is not None and (not isinstance(profile.calib_cap, int)
+                                              or profile.calib_cap < profile.calib_rollouts):
+            raise SpecError(f"{source}: calib_cap must be an integer >= calib_rollouts ({profile.calib_rollouts}), "
+                            f"got {profile.calib_cap!r}; leave it out for a fixed-size calibration set")
         if profile.sim is not None and profile.sim not in ("fast", "reference"):
             raise SpecError(f"{source}: sim {profile.sim!r} unknown; choose from fast, reference")
         return profile
