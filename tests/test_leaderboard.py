@@ -224,7 +224,7 @@ def test_overview_sets_within_condition_auroc_beside_pooled_with_what_is_behind_
     assert "| knn | 0.600 | **0.750** |" in text
     assert "- lift / low_dim: 1 policy; pooled 70 test rollouts (30 failures); within: a (20 / 25), b (22 / 30)" in text
     assert "- c: seeds 30000-30042 (2 batches): 3 failures, 40 successes; why" in text
-    assert "- calibration, in-domain: seeds 20000-20079 (2 batches): 61 failures, 19 successes; enough" in text
+    assert "- calib: seeds 20000-20079 (2 batches): 61 failures, 19 successes; enough" in text
 
 
 def test_cells_name_the_policy_behind_the_rows_and_why_a_cell_has_none(tmp_path):

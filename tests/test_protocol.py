@@ -302,12 +302,18 @@ def test_an_adaptive_calibration_set_grows_in_seeded_batches_and_keys_the_fits(m
     assert [k for k in common.fit_inputs(before.files)] == ["train", "calib", "policy"]
     assert before.calib_set.batches == 1 and before.calib_set.stop.startswith("fixed size")
     first = sum(r.success for r in before.calib)
-    assert 0 < first < len(before.calib), "the smoke policy's calibration set needs both outcomes"
-    monkeypatch.setattr(M, "min_calibration_successes", lambda alpha: first + 1)  # one batch is too few
+    assert first > 0, "the smoke policy succeeds in none of its calibration rollouts: the test proves nothing"
     adaptive = fixed.with_overrides(calib_cap=3 * fixed.calib_rollouts)
+    monkeypatch.setattr(M, "min_calibration_successes", lambda alpha: first)  # one batch is enough
+    assert common.collect_sets("lift", "low_dim", adaptive, workers=1, include_test=False).files == before.files
+    monkeypatch.setattr(M, "min_calibration_successes", lambda alpha: first + 1)  # one batch is too few
     sets = common.collect_sets("lift", "low_dim", adaptive, workers=2)
     record = sets.calib_set
     assert record.batches > 1 and "calib#1" in sets.files and sets.files["calib"] == before.files["calib"]
+    outcomes = [r.success for r in sets.calib]
+    for k in range(1, record.batches):  # after each earlier batch the rule asked for another
+        seen = outcomes[:fixed.calib_rollouts * k]
+        assert common.calib_stop(seen.count(False), seen.count(True), adaptive.alpha, adaptive.calib_cap) is None
     assert [r.seed for r in sets.calib] == list(range(common.SEED_BASE["calib"],
                                                       common.SEED_BASE["calib"] + record.rollouts))
     assert record.successes == sum(r.success for r in sets.calib)

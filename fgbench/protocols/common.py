@@ -52,8 +52,8 @@ STREAM_TOLERANCE = 1e-4
 # -- rollout sets ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ConditionRollouts:
-    """How one condition's test set came to be: `batches` seeded batches from seed `first_seed`
-    (contiguous seeds), their outcomes and why no further batch was rolled out."""
+    """How one condition's test set (or the calibration set) came to be: `batches` seeded batches
+    from seed `first_seed` (contiguous seeds), their outcomes and why no further batch was rolled out."""
 
     condition: str
     first_seed: int

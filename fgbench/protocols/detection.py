@@ -555,12 +555,16 @@ def _test_set_lines(cell: Cell) -> list[str]:
     for (policy, pool), rows in df.groupby(["policy_seed", "pool"], sort=True):
         who = f" (policy {policy})" if several else ""
         lines.append(f"- {pool.removesuffix('_within')}{who}: {rows.reason.iloc[0]}")
+    lines.append("")
     # how the calibration set came to be (rows written before calib_cap existed have no reason)
     calib = cell.df[(cell.df.metric == "calibration_successes") & (cell.df.reason.fillna("") != "")]
-    for policy, rows in calib.groupby("policy_seed", sort=True):
-        who = f" (policy {policy})" if several else ""
-        lines.append(f"- calibration, in-domain{who}: {rows.reason.iloc[0]}")
-    return lines + [""]
+    if not calib.empty:
+        lines += ["Calibration rollouts, in-domain (with the profile's calib_cap, seeded batches until their "
+                  "successes give a finite threshold τ or the cap):", ""]
+        for policy, rows in calib.groupby("policy_seed", sort=True):
+            lines.append(f"- {'policy ' + str(policy) if several else 'calib'}: {rows.reason.iloc[0]}")
+        lines.append("")
+    return lines
 
 
 def _condition_table(cell: Cell, keys: list[str]) -> list[str]:
