@@ -47,6 +47,17 @@ def test_other_noise_shapes_keep_the_trajectory_variance(kind):
     np.testing.assert_allclose(eps.std(0).numpy(), feats[0].std(0), rtol=0.06)
 
 
+@pytest.mark.parametrize("kind", ["uniform", "laplace", "trajectory"])
+def test_noise_stays_finite_when_the_uniform_draw_is_zero(kind, monkeypatch):
+    """torch.rand returns 0 about once in 2^24 draws: the lift ablation's laplace fits of seeds 1
+    and 2 met one, and an infinite negative made every score NaN."""
+    cfg = FailGuardConfig(**TINY, noise=kind)
+    trajs = _Trajectories([np.random.default_rng(0).normal(size=(50, 3))], [0], cfg, k_hidden=3)
+    x, last, traj, end = trajs.sample(20, np.random.default_rng(0))
+    monkeypatch.setattr(torch, "rand", lambda shape, generator=None: torch.zeros(shape))
+    assert torch.isfinite(trajs.augment(x, last, traj, end, 2, torch.Generator().manual_seed(0))).all()
+
+
 def test_noise_on_hidden_state_only_leaves_actions_clean():
     cfg = FailGuardConfig(**TINY, augment_actions=False)
     trajs = _Trajectories([np.random.default_rng(0).normal(size=(50, 5))], [0], cfg, k_hidden=3)

@@ -134,7 +134,8 @@ class _Trajectories:
         if cfg.noise == "uniform":  # same variance: U(-√3σ, √3σ)
             eps = (torch.rand(shape, generator=gen) * 2 - 1) * math.sqrt(3.0)
         elif cfg.noise == "laplace":  # same variance: Laplace(0, σ/√2)
-            u = torch.rand(shape, generator=gen) - 0.5
+            # inverse CDF on u in (-1/2, 1/2): torch.rand can return 0, whose u = -1/2 gives log(0) = -inf
+            u = (torch.rand(shape, generator=gen) - 0.5).clamp(min=-0.5 + 2.0 ** -24)
             eps = -torch.sign(u) * torch.log1p(-2 * u.abs()) / math.sqrt(2.0)
         else:
             eps = torch.randn(shape, generator=gen)
