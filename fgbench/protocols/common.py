@@ -181,8 +181,14 @@ def batch_stop(failures: int, successes: int, cap: int | None) -> str | None:
         return f"the cap of {cap} rollouts reached"
     if rare_count == 0:
         return f"all {n} rollouts {'succeeded' if failures == 0 else 'failed'}: this condition has one class"
-    if n * floor / (rare_count + 1) > cap:
-        return (f"{rare_count} {rarer} in {n}: {floor} would take about {round(n * floor / rare_count)} rollouts, "
+    return _beyond_cap(rare_count, rarer, n, floor, cap)
+
+
+def _beyond_cap(count: int, what: str, rollouts: int, need: int, cap: int) -> str | None:
+    """Why another batch is pointless: even one more of `what` than the `count` seen in `rollouts`
+    (an optimistic projection) needs more than `cap` rollouts to reach `need` of them; else None."""
+    if rollouts * need / (count + 1) > cap:
+        return (f"{count} {what} in {rollouts}: {need} would take about {round(rollouts * need / count)} rollouts, "
                 f"beyond the cap of {cap}")
     return None
 
@@ -201,10 +207,7 @@ def calib_stop(failures: int, successes: int, alpha: float, cap: int | None) -> 
         return f"the cap of {cap} rollouts reached with {successes} successes (alpha={alpha} needs {need})"
     if successes == 0:
         return f"no success in {rollouts} rollouts"
-    if rollouts * need / (successes + 1) > cap:
-        return (f"{successes} successes in {rollouts}: {need} would take about {round(rollouts * need / successes)} "
-                f"rollouts, beyond the cap of {cap}")
-    return None
+    return _beyond_cap(successes, "successes", rollouts, need, cap)
 
 
 def collect_plan(policy: str | Path, task: str, modality: str, profile: Profile, workers: int | None = None,
